@@ -1,0 +1,220 @@
+"""The ``relay`` command.
+
+    relay router [--listen EP]            a Zenoh router (Python; no zenohd needed)
+    relay run NAME [options]              one operator or edge process (``relay run --list``)
+    relay launch FILE [--only LABEL]      a dataflow of processes, supervised
+    relay status                          processes alive on the network, with counters
+    relay graph [--edge A B]              the learned handover graph, as JSON
+    relay demo                            the smoke dataflow end to end
+
+Every failure a user can cause (bad flag, unreachable router, unknown name, bad file) ends in
+one line on stderr and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from relay import __version__
+
+DATAFLOWS = Path(__file__).parent / "dataflows"
+
+
+def _network_parser() -> argparse.ArgumentParser:
+    from relay import runtime
+
+    parent = argparse.ArgumentParser(add_help=False)
+    runtime.add_network_arguments(parent)
+    return parent
+
+
+def _open_bus(args: argparse.Namespace, role: str):
+    from relay import runtime
+    from relay.bus import ZenohBus
+
+    return ZenohBus.open(runtime.network_options(args), role)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from relay.keys import Keys
+
+    keys = Keys(args.prefix)
+    bus = _open_bus(args, "status")
+    try:
+        alive = bus.alive(keys.alive_all(), timeout_s=args.timeout)
+        stats = {}
+        for _key, payload in bus.query(keys.stats("*", "*"), timeout_s=args.timeout):
+            try:
+                body = json.loads(payload)
+                stats[(body["role"], body["id"])] = body
+            except (ValueError, KeyError, TypeError):
+                continue
+    finally:
+        bus.close()
+    rows = []
+    for key in alive:
+        parsed = keys.parse(key)
+        body = stats.get((parsed.role, parsed.ident), {})
+        counters = body.get("keys", {})
+        total = {name: sum(c.get(name, 0) for c in counters.values())
+                 for name in ("received", "published", "stale_dropped", "decode_errors",
+                              "handler_errors")}
+        rows.append({"role": parsed.role, "id": parsed.ident, "pid": body.get("pid"), **total})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    if not rows:
+        print("no Robot-Relay process is alive on this network")
+        return 0
+    cols = ("role", "id", "pid", "received", "published", "stale_dropped", "decode_errors",
+            "handler_errors")
+    widths = [max(len(c), *(len(str(r[c])) for r in rows)) for c in cols]
+    print("  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)))
+    for r in rows:
+        print("  ".join(str(r[c]).ljust(w) for c, w in zip(cols, widths, strict=True)))
+    return 0
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    from relay.keys import Keys
+    from relay.messages import CameraGraph, DecodeError, HandoverEdge
+
+    keys = Keys(args.prefix)
+    selector = keys.graph_edge(*args.edge) if args.edge else keys.graph()
+    bus = _open_bus(args, "graph")
+    try:
+        replies = bus.query(selector, timeout_s=args.timeout)
+    finally:
+        bus.close()
+    if not replies:
+        print(f"relay graph: error: no graph service answered on {selector}", file=sys.stderr)
+        return 1
+    _key, payload = replies[0]
+    try:
+        if args.edge:
+            body = json.loads(payload)
+            HandoverEdge(**{k: tuple(v) if isinstance(v, list) else v for k, v in body.items()})
+            print(json.dumps(body, indent=2, sort_keys=True))
+        else:
+            print(CameraGraph.from_json(payload).to_json())
+    except (DecodeError, ValueError, TypeError) as exc:
+        print(f"relay graph: error: the graph service sent an invalid graph: {exc}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
+    from relay.registry import PROCESSES, UnknownProcess, resolve
+
+    if args.list or not args.name:
+        for name in sorted(PROCESSES):
+            print(name)
+        return 0 if args.list else 2
+    try:
+        entry = resolve(args.name)
+    except UnknownProcess as exc:
+        print(f"relay run: error: {exc}", file=sys.stderr)
+        return 2
+    return entry(rest)
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from relay import launch
+
+    return launch.main_launch(args.file, only=args.only, prefix=args.prefix,
+                              connect=tuple(args.connect), log_level=args.log_level)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from relay import launch
+
+    print("relay demo: smoke dataflow (synthetic camera -> blob detector -> sink) through a "
+          f"router on {args.listen}")
+    flow_file = DATAFLOWS / "smoke.json5"
+    text = flow_file.read_text().replace("tcp/127.0.0.1:7447", args.listen)
+    flow = launch.parse_dataflow(text, str(flow_file))
+    launcher = launch.Launcher(flow, prefix=args.prefix, log_level=args.log_level)
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: launcher.request_stop())
+    signal.signal(signal.SIGTERM, lambda *_: launcher.request_stop())
+    code = launcher.run()
+    print("relay demo: " + ("finished" if code == 0 else f"failed (exit {code})"))
+    return code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="relay", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"robot-relay {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    net = _network_parser()
+
+    sub.add_parser("router", help="run a Zenoh router", add_help=False)
+    run = sub.add_parser("run", help="run one operator or edge process", add_help=False)
+    run.add_argument("name", nargs="?", help="process name (see --list)")
+    run.add_argument("--list", action="store_true", help="list the known names")
+
+    launch = sub.add_parser("launch", help="start a dataflow file's processes")
+    launch.add_argument("file", help="dataflow json5 file")
+    launch.add_argument("--only", metavar="LABEL", help="start only processes with this host")
+    launch.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                        help="router endpoint(s) for the processes (default: from the file)")
+    launch.add_argument("--prefix", default=os.environ.get("RELAY_PREFIX", "relay"))
+    launch.add_argument("--log-level", default="info",
+                        choices=("debug", "info", "warning", "error"))
+
+    status = sub.add_parser("status", parents=[net], help="list live processes")
+    status.add_argument("--timeout", type=float, default=1.0, help="query timeout (s)")
+    status.add_argument("--json", action="store_true", help="print JSON")
+
+    graph = sub.add_parser("graph", parents=[net], help="print the handover graph")
+    graph.add_argument("--edge", nargs=2, metavar=("SRC", "DST"), help="one edge only")
+    graph.add_argument("--timeout", type=float, default=2.0, help="query timeout (s)")
+
+    demo = sub.add_parser("demo", help="run the demo dataflow end to end")
+    demo.add_argument("--listen", default="tcp/127.0.0.1:7447", help="router endpoint")
+    demo.add_argument("--prefix", default=os.environ.get("RELAY_PREFIX", "relay"))
+    demo.add_argument("--log-level", default="warning",
+                      choices=("debug", "info", "warning", "error"))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from relay.bus import BusError
+    from relay.config import ConfigError
+
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    # `router` and `run` hand their remaining flags to the process's own parser (its --help).
+    if argv and argv[0] in ("router", "run"):
+        head, rest = argv[0], argv[1:]
+        if head == "router":
+            from relay.router import main as router_main
+
+            return router_main(rest)
+        if rest and not rest[0].startswith("-"):
+            return cmd_run(argparse.Namespace(name=rest[0], list=False), rest[1:])
+        if "--list" in rest:
+            return cmd_run(argparse.Namespace(name=None, list=True), [])
+        print("usage: relay run NAME [options]   (relay run --list shows the names; "
+              "relay run NAME --help its options)", file=sys.stderr)
+        return 2 if "-h" not in rest and "--help" not in rest else 0
+    args = parser.parse_args(argv)
+    handlers = {"status": cmd_status, "graph": cmd_graph, "launch": cmd_launch,
+                "demo": cmd_demo}
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return handlers[args.command](args)
+    except (BusError, ConfigError) as exc:
+        print(f"relay {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,27 @@
+"""Names accepted by ``relay run``: every operator and edge process, and where it lives."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+#: name -> "module:function"; the function takes argv and returns an exit code.
+PROCESSES: dict[str, str] = {
+    "router": "relay.router:main",
+    "edge-camera-synthetic": "edge.synthetic_camera:main",
+    "blob-detector": "operators.blob_detector:main",
+    "detection-sink": "operators.detection_sink:main",
+}
+
+
+class UnknownProcess(LookupError):
+    pass
+
+
+def resolve(name: str) -> Callable[[list[str] | None], int]:
+    target = PROCESSES.get(name)
+    if target is None:
+        raise UnknownProcess(
+            f"unknown operator or edge process {name!r}; known: {', '.join(sorted(PROCESSES))}")
+    module, _, func = target.partition(":")
+    return getattr(importlib.import_module(module), func)
