@@ -7,9 +7,11 @@ unit tests. Payloads are bytes; encoding and decoding belong to the runtime.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +61,8 @@ class Bus(Protocol):
     def watch_alive(self, key_expr: str, callback: AliveCallback) -> Handle: ...
 
     def has_subscribers(self, key: str) -> bool: ...
+
+    def wait_for_subscribers(self, key: str, timeout_s: float) -> bool: ...
 
     def close(self) -> None: ...
 
@@ -145,7 +149,7 @@ class ZenohBus:
 
         self._z = zenoh
         self.session = session
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[tuple[str, bool], Any] = {}
 
     @classmethod
     def open(cls, options: ZenohOptions, role: str) -> ZenohBus:
@@ -160,7 +164,7 @@ class ZenohBus:
         return cls(session)
 
     def _publisher(self, key: str, latest_only: bool) -> Any:
-        pub = self._publishers.get(key)
+        pub = self._publishers.get((key, latest_only))
         if pub is None:
             z = self._z
             if latest_only:
@@ -173,7 +177,7 @@ class ZenohBus:
                     key, congestion_control=z.CongestionControl.BLOCK,
                     reliability=z.Reliability.RELIABLE, priority=z.Priority.INTERACTIVE_HIGH,
                     express=True)
-            self._publishers[key] = pub
+            self._publishers[key, latest_only] = pub
         return pub
 
     def publish(self, key: str, payload: bytes, *, latest_only: bool) -> None:
@@ -224,22 +228,25 @@ class ZenohBus:
         return self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
 
     def has_subscribers(self, key: str) -> bool:
-        return bool(self._publisher(key, latest_only=True).matching_status.matching) \
-            if key in self._publishers else self._probe_matching(key)
+        # The publisher stays declared, so its matching status follows the network.
+        return bool(self._publisher(key, latest_only=True).matching_status.matching)
 
-    def _probe_matching(self, key: str) -> bool:
+    def wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        """Block until some subscriber matches ``key`` (True) or the timeout passes (False)."""
+        matched = threading.Event()
         pub = self.session.declare_publisher(key)
+        listener = pub.declare_matching_listener(
+            lambda status: matched.set() if status.matching else None)
         try:
-            return bool(pub.matching_status.matching)
+            return bool(pub.matching_status.matching) or matched.wait(timeout_s)
         finally:
+            listener.undeclare()
             pub.undeclare()
 
     def close(self) -> None:
         for pub in self._publishers.values():
-            try:
+            with contextlib.suppress(self._z.ZError):
                 pub.undeclare()
-            except self._z.ZError:
-                pass
         self._publishers.clear()
         self.session.close()
 

@@ -24,7 +24,7 @@ class ConfigError(ValueError):
     """Settings that cannot be used; the message names the field or file."""
 
 
-def setting(default: Any, help: str, **kwargs: Any) -> Any:  # noqa: A002 - argparse's word
+def setting(default: Any, help: str, **kwargs: Any) -> Any:
     """A settings field with a help text (state the unit in it)."""
     if isinstance(default, list | dict | set):
         raise TypeError("use a tuple for sequence defaults (settings are frozen)")

@@ -97,6 +97,9 @@ class FakeBus:
         with self._lock:
             return any(intersects(e.key_expr, key) for e in self._subs)
 
+    def wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        return self.has_subscribers(key)  # delivery is synchronous: nothing to wait for
+
     def close(self) -> None:
         self.closed = True
 

@@ -86,7 +86,7 @@ class Stats:
     """Counters per concrete key, safe to update from transport threads."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self.keys: dict[str, KeyStats] = collections.defaultdict(KeyStats)
 
     def bump(self, key: str, counter: str, error: str = "") -> int:
@@ -96,10 +96,16 @@ class Stats:
             setattr(entry, counter, value)
             if error:
                 entry.last_error = error
+            self._lock.notify_all()
             return value
 
-    def get(self, key: str) -> KeyStats:
+    def wait_for(self, predicate: Callable[[Stats], bool], timeout_s: float) -> bool:
+        """Block until ``predicate(self)`` holds (re-checked on every count) or time runs out."""
         with self._lock:
+            return self._lock.wait_for(lambda: predicate(self), timeout_s)
+
+    def get(self, key: str) -> KeyStats:
+        with self._lock:  # re-entrant: also called from predicates inside wait_for
             return KeyStats(**vars(self.keys[key])) if key in self.keys else KeyStats()
 
     def total(self, counter: str) -> int:

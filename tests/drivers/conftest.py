@@ -13,6 +13,21 @@ import numpy as np
 import pytest
 
 
+def _open_fds() -> set[str]:
+    return set(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else set()
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_threads_or_fds() -> Iterator[None]:
+    """Every driver test must join the threads and close the fds it started."""
+    threads = set(threading.enumerate())
+    fds = _open_fds()
+    yield
+    leaked = [t.name for t in threading.enumerate() if t not in threads and t.is_alive()]
+    assert not leaked, f"threads left running: {leaked}"
+    assert _open_fds() <= fds, f"fds left open: {sorted(_open_fds() - fds)}"
+
+
 class FakeKobuki:
     """The robot end of a pty: strictly checks every command packet the driver writes.
 

@@ -1,0 +1,92 @@
+"""Test helpers: Zenoh routers on free loopback ports, waiting on conditions, child processes.
+
+Every session opened here has multicast scouting off and connects only to the test's own
+router, so parallel test runs (or other software on the host) never see each other.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Router:
+    """An in-process Zenoh router on a free loopback port."""
+
+    def __init__(self) -> None:
+        import zenoh
+
+        for _attempt in range(5):
+            self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"router"')
+            conf.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            try:
+                self.session = zenoh.open(conf)
+                return
+            except zenoh.ZError:  # the port was taken between probe and bind; try another
+                continue
+        raise RuntimeError("could not start a test router")
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class Signal:
+    """A condition a test waits on: callbacks call ``update()``, the test ``wait(pred)``s."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+
+    def update(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait(self, predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
+        with self._cond:
+            return self._cond.wait_for(predicate, timeout)
+
+
+class Children:
+    """Child processes a test starts; all are killed and reaped at teardown."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def relay(self, *args: str, **kwargs) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", "relay", *args], cwd=REPO, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                **kwargs)
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+            if proc.stdout:
+                proc.stdout.close()
+
+
+def run_relay(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "relay", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)

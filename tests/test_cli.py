@@ -1,0 +1,93 @@
+"""The `relay` command: help everywhere, one-line errors, status and graph over a router."""
+
+import threading
+
+import pytest
+from support import Signal, free_port, run_relay
+
+from relay import messages as m
+from relay.keys import Keys
+from relay.runtime import Runner
+
+K = Keys()
+
+
+def one_line_error(proc):
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    return lines[-1]
+
+
+@pytest.mark.parametrize("args", [["--help"], ["run", "--list"], ["run", "blob-detector",
+                                                                   "--help"],
+                                  ["router", "--help"], ["launch", "--help"],
+                                  ["status", "--help"], ["graph", "--help"], ["demo", "--help"],
+                                  ["run", "edge-camera-synthetic", "--help"]])
+def test_help(args):
+    proc = run_relay(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert "usage" in proc.stdout.lower() or "blob-detector" in proc.stdout
+
+
+def test_unknown_operator():
+    line = one_line_error(run_relay("run", "teleporter"))
+    assert "unknown operator or edge process 'teleporter'" in line
+
+
+def test_bad_setting_value():
+    line = one_line_error(run_relay("run", "blob-detector", "--threshold", "999"))
+    assert "threshold must be in 0..255" in line
+
+
+def test_bad_flag():
+    proc = run_relay("status", "--bogus")
+    assert proc.returncode == 2 and "unrecognized arguments" in proc.stderr
+
+
+def test_unreachable_router():
+    dead = f"tcp/127.0.0.1:{free_port()}"
+    for args in (["status"], ["graph"], ["run", "blob-detector"]):
+        line = one_line_error(run_relay(*args, "--connect", dead))
+        assert "cannot join the Zenoh network" in line, args
+
+
+def test_missing_dataflow_file():
+    line = one_line_error(run_relay("launch", "/nonexistent.json5"))
+    assert "cannot read dataflow" in line
+
+
+class GraphService:
+    role = "graph"
+
+    def __init__(self, graph):
+        self.graph = graph
+
+    def setup(self, ctx):
+        ctx.serve(K.graph(), lambda key, params: (K.graph(), self.graph.to_json()))
+
+
+@pytest.mark.integration
+def test_status_and_graph_over_a_router(router, make_bus):
+    graph = m.CameraGraph(("7", "8"), (m.HandoverEdge("7", "8", (10, 20), (30, 40), 12, 5.0),))
+    runner = Runner(GraphService(graph), make_bus(), keys=K, ident="g1", install_signals=False)
+    thread = threading.Thread(target=runner.run)
+    thread.start()
+    try:
+        assert runner.started.wait(10)
+        watcher = make_bus()
+        alive = Signal()
+        seen = []
+        watcher.watch_alive(K.alive_all(), lambda k, a: (seen.append(k), alive.update()))
+        assert alive.wait(lambda: K.alive("graph", "g1") in seen)
+        status = run_relay("status", "--connect", router.endpoint)
+        assert status.returncode == 0, status.stderr
+        assert "graph" in status.stdout and "g1" in status.stdout
+        shown = run_relay("graph", "--connect", router.endpoint)
+        assert shown.returncode == 0, shown.stderr
+        assert m.CameraGraph.from_json(shown.stdout) == graph
+    finally:
+        runner.request_stop()
+        thread.join(10)
+    empty = run_relay("graph", "--connect", router.endpoint, "--timeout", "0.5")
+    assert empty.returncode == 1 and "no graph service answered" in empty.stderr

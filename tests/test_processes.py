@@ -1,0 +1,67 @@
+"""Whole processes over a real router: liveliness, signals, and the smoke dataflow."""
+
+import json
+import signal
+
+import pytest
+from support import Signal, free_port, run_relay
+
+from relay.keys import Keys
+
+pytestmark = pytest.mark.integration
+K = Keys()
+
+
+def watch(bus, key_expr):
+    events: list[tuple[str, bool]] = []
+    changed = Signal()
+    bus.watch_alive(key_expr, lambda k, a: (events.append((k, a)), changed.update()))
+    return events, changed
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGKILL, -9), (signal.SIGTERM, 0),
+                                       (signal.SIGINT, 0)])
+def test_liveliness_follows_a_process(router, make_bus, children, sig, code):
+    events, changed = watch(make_bus(), K.alive("blob-detector", "*"))
+    proc = children.relay("run", "blob-detector", "--connect", router.endpoint, "--id", "p1")
+    key = K.alive("blob-detector", "p1")
+    assert changed.wait(lambda: (key, True) in events, timeout=30), proc
+    proc.send_signal(sig)
+    assert proc.wait(30) == code
+    assert changed.wait(lambda: events[-1] == (key, False), timeout=30)
+    if sig != signal.SIGKILL:
+        assert "stopped (exit 0)" in proc.stdout.read()
+
+
+def test_smoke_dataflow_end_to_end_with_status(children):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    demo = children.relay("demo", "--listen", endpoint, "--log-level", "info")
+    lines = []
+    for line in demo.stdout:  # the launcher echoes the router's ready line
+        lines.append(line)
+        if "listening on" in line:
+            break
+    else:
+        pytest.fail("demo ended before its router was up:\n" + "".join(lines))
+    from relay.bus import ZenohBus, ZenohOptions
+
+    bus = ZenohBus.open(ZenohOptions(mode="client", connect=(endpoint,),
+                                     multicast_scouting=False), "test")
+    try:
+        events, changed = watch(bus, K.alive_all())
+        roles = {"edge-camera", "blob-detector", "detection-sink"}
+        assert changed.wait(lambda: roles <= {K.parse(k).role for k, a in events if a},
+                            timeout=30)
+        status = run_relay("status", "--connect", endpoint, "--json")
+    finally:
+        bus.close()
+    assert status.returncode == 0, status.stderr
+    listed = {row["role"]: row for row in json.loads(status.stdout)}
+    assert roles | {"router"} <= set(listed)
+    assert listed["detection-sink"]["id"] == "sink"
+    rest = demo.stdout.read()
+    assert demo.wait(60) == 0, rest
+    summary = json.loads(next(ln.split("| ", 1)[1] for ln in rest.splitlines()
+                              if '"detections"' in ln))
+    assert summary["ok"] and summary["detections"] >= 75 and summary["seen"] >= 75
+    assert "relay demo: finished" in rest

@@ -1,0 +1,88 @@
+"""The runtime over a real Zenoh router on a loopback port (sessions in this process)."""
+
+import threading
+
+import pytest
+from support import Signal
+from test_runtime_fake import Recorder, frame
+
+from relay import messages as m
+from relay.keys import Keys
+from relay.runtime import Runner
+
+pytestmark = pytest.mark.integration
+K = Keys()
+
+
+@pytest.fixture
+def running(make_bus):
+    """Start a Recorder on its own client session; yield (op, runner, publisher bus)."""
+    op = Recorder()
+    runner = Runner(op, make_bus(), keys=K, ident="z1", install_signals=False)
+    thread = threading.Thread(target=runner.run)
+    thread.start()
+    assert runner.started.wait(10)
+    pub = make_bus()
+    # The router propagates declarations asynchronously: wait until ours can reach them.
+    assert pub.wait_for_subscribers(K.cmd_vel("r1"), 10)
+    assert pub.wait_for_subscribers(K.frame("3"), 10)
+    yield op, runner, pub
+    runner.request_stop()
+    thread.join(10)
+    assert not thread.is_alive()
+
+
+def test_latest_only_frames_under_a_slow_consumer(running):
+    op, runner, pub = running
+    op.gate.clear()
+    pub.publish(K.frame("3"), m.encode(frame(0)), latest_only=True)
+    assert op.entered.wait(10)
+    for seq in range(1, 50):
+        pub.publish(K.frame("3"), m.encode(frame(seq)), latest_only=True)
+    # Wait until the runner has received all 49 frames it will get while blocked.
+    assert runner.stats.wait_for(lambda st: st.get(K.frame("3")).received == 50, 10)
+    op.gate.set()
+    assert op.changed.wait(lambda: len(op.frames) == 2)
+    assert op.frames == [("3", 0), ("3", 49)]
+    assert runner.stats.get(K.frame("3")).stale_dropped == 48
+
+
+def test_reliable_commands_arrive_complete_and_in_order(running):
+    op, _runner, pub = running
+    for seq in range(2000):
+        pub.publish(K.cmd_vel("r1"), m.encode(m.CmdVel("r1", 0.1, 0.0, seq, seq)),
+                    latest_only=False)
+    assert op.changed.wait(lambda: len(op.cmds) == 2000, timeout=20)
+    assert op.cmds == list(range(2000))
+
+
+def test_malformed_payload_is_counted_and_serving_goes_on(running):
+    op, runner, pub = running
+    pub.publish(K.cmd_vel("r1"), b"\xc1\xc1 not msgpack", latest_only=False)
+    pub.publish(K.cmd_vel("r1"), m.encode(m.CmdVel("r1", 0.1, 0.0, 0, 42)), latest_only=False)
+    assert op.changed.wait(lambda: op.cmds == [42], timeout=10)
+    assert runner.stats.get(K.cmd_vel("r1")).decode_errors == 1
+    [(_key, payload)] = pub.query(K.info("3") + "?det-7")
+    assert m.decode(payload, m.CameraInfo).detector_version == "det-7"
+
+
+def test_liveliness_token_follows_the_runner(make_bus):
+    watcher = make_bus()
+    seen: dict[str, bool] = {}
+    changed = Signal()
+
+    def on_alive(key, alive):
+        seen[key] = alive
+        changed.update()
+
+    watcher.watch_alive(K.alive_all(), on_alive)
+    runner = Runner(Recorder(), make_bus(), keys=K, ident="lv", install_signals=False)
+    thread = threading.Thread(target=runner.run)
+    thread.start()
+    key = K.alive("recorder", "lv")
+    assert changed.wait(lambda: seen.get(key) is True)
+    alive_now = watcher.alive(K.alive_all())
+    assert alive_now == [key], alive_now
+    runner.request_stop()
+    thread.join(10)
+    assert changed.wait(lambda: seen.get(key) is False)
