@@ -187,7 +187,12 @@ class ZenohBus:
         def on_sample(sample: Any) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        return self.session.declare_subscriber(key_expr, on_sample)
+        # Called directly on Zenoh's receive thread (callbacks here only enqueue), which keeps
+        # the arrival order across subscriptions; zenoh-python's default runs each
+        # subscription's callbacks on a thread of its own, so messages on different keys
+        # would reach the runtime in no fixed order.
+        handler = self._z.handlers.Callback(on_sample, indirect=False)
+        return self.session.declare_subscriber(key_expr, handler)
 
     def serve(self, key_expr: str, callback: QueryCallback) -> Handle:
         def on_query(query: Any) -> None:
@@ -232,16 +237,19 @@ class ZenohBus:
         return bool(self._publisher(key, latest_only=True).matching_status.matching)
 
     def wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
-        """Block until some subscriber matches ``key`` (True) or the timeout passes (False)."""
+        """Block until some subscriber matches ``key`` (True) or the timeout passes (False).
+
+        Uses the same publisher as :meth:`has_subscribers`, so once this returned True that
+        one answers True at once too (a newly declared publisher learns its matches later).
+        """
         matched = threading.Event()
-        pub = self.session.declare_publisher(key)
+        pub = self._publisher(key, latest_only=True)
         listener = pub.declare_matching_listener(
             lambda status: matched.set() if status.matching else None)
         try:
             return bool(pub.matching_status.matching) or matched.wait(timeout_s)
         finally:
             listener.undeclare()
-            pub.undeclare()
 
     def close(self) -> None:
         for pub in self._publishers.values():

@@ -124,11 +124,11 @@ class OperatorHarness:
     """Run one operator's handlers synchronously (dora's MockNode, for Robot-Relay)."""
 
     def __init__(self, operator: Any, *, keys: Keys | None = None, ident: str = "test") -> None:
-        from relay.runtime import Context
+        from relay.runtime import Context, is_operator
 
         self.keys = keys or Keys()
         self.ctx = Context(keys=self.keys, role=getattr(operator, "role", "operator"),
-                           ident=ident)
+                           ident=ident, forbid_sim=is_operator(operator))
         self.operator = operator
         operator.setup(self.ctx)
         self.outputs: list[tuple[str, Any]] = []

@@ -421,6 +421,43 @@ class GraphUpdate:
     TAG: ClassVar[str]
 
 
+# ---------------------------------------------------------------------------------------------
+# Simulator-only messages: published under <prefix>/sim/** for scoring and tests. No operator
+# may subscribe to them (a test enforces it); they exist here so one codec serves everything.
+
+
+@dataclass(frozen=True)
+class SimCameraTruth:
+    cam: str
+    visible: bool
+    visible_fraction: float
+    bbox: tuple[float, float, float, float] | None = None  # px, of the visible silhouette
+    center: tuple[float, float] | None = None  # px
+    heading: float | None = None  # rad, image space
+
+
+@message("sim_truth")
+@dataclass(frozen=True)
+class SimTruth:
+    robot: str
+    stamp_ns: int  # simulated time of the frames published with it
+    pose: tuple[float, float, float]  # world x, y (m), theta (rad)
+    velocity: tuple[float, float]  # m/s, rad/s
+    cams: tuple[SimCameraTruth, ...] = ()
+    collisions: int = 0  # collision episodes so far
+    TAG: ClassVar[str]
+
+
+@message("sim_collision")
+@dataclass(frozen=True)
+class SimCollision:
+    robot: str
+    stamp_ns: int
+    pose: tuple[float, float, float]
+    obstacle: str
+    TAG: ClassVar[str]
+
+
 MESSAGE_TYPES: tuple[type, ...] = tuple(_REGISTRY.values())
 
 

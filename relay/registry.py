@@ -8,7 +8,10 @@ from collections.abc import Callable
 #: name -> "module:function"; the function takes argv and returns an exit code.
 PROCESSES: dict[str, str] = {
     "router": "relay.router:main",
+    "edge-camera": "edge.camera:main",
     "edge-camera-synthetic": "edge.synthetic_camera:main",
+    "edge-robot": "edge.robot:main",
+    "sim": "edge.sim_node:main",
     "blob-detector": "operators.blob_detector:main",
     "detection-sink": "operators.detection_sink:main",
 }

@@ -44,7 +44,7 @@ from typing import Any
 from relay import config as relay_config
 from relay import messages
 from relay.bus import Bus, BusError, Handle, QueryRequest, ZenohBus, ZenohOptions, undeclare_all
-from relay.keys import DEFAULT_PREFIX, Keys, check_name
+from relay.keys import DEFAULT_PREFIX, Keys, check_name, touches_sim
 
 Publication = tuple[str, Any]
 log = logging.getLogger("relay.runtime")
@@ -135,6 +135,11 @@ class Context:
     served: list[Served] = field(default_factory=list)
     stop_code: int | None = None
     wake: Callable[[], None] = lambda: None
+    #: Frames are published latest-only (dropped under congestion). A source that paces
+    #: itself by the pipeline (the simulator's fast clock) sets this so none is ever lost.
+    reliable_frames: bool = False
+    #: Operators (code under operators/) must never see the simulator's ground truth.
+    forbid_sim: bool = False
 
     def __post_init__(self) -> None:
         self.log = logging.getLogger(f"relay.{self.role}")
@@ -144,6 +149,9 @@ class Context:
                   handler: Callable[[str, Any], Any], *, latest_only: bool | None = None) -> None:
         if latest_only is None:
             latest_only = message_type is messages.Frame
+        if self.forbid_sim and touches_sim(key_expr, self.keys.prefix):
+            raise ValueError(f"{self.role} may not subscribe to {key_expr}: it can receive "
+                             "the simulator's ground truth, which operators must never read")
         self.subscriptions.append(Subscription(key_expr, message_type, handler, latest_only))
 
     def every(self, period_s: float, handler: Callable[[], Any]) -> None:
@@ -179,6 +187,9 @@ class Context:
 
     def has_subscribers(self, key: str) -> bool:
         return self.bus is not None and self.bus.has_subscribers(key)
+
+    def wait_for_subscribers(self, key: str, timeout_s: float) -> bool:
+        return self.bus is not None and self.bus.wait_for_subscribers(key, timeout_s)
 
     # --- dispatch (used by the runner and by OperatorHarness) ----------------------------
     def deliver(self, sub: Subscription, key: str, payload: bytes) -> list[Publication]:
@@ -241,7 +252,8 @@ class Runner:
         self.bus = bus
         role = getattr(operator, "role", type(operator).__name__.lower())
         self.ctx = Context(keys=keys or Keys(), role=check_name(role, "role"),
-                           ident=check_name(ident or default_ident(), "process id"), bus=bus)
+                           ident=check_name(ident or default_ident(), "process id"), bus=bus,
+                           forbid_sim=is_operator(operator))
         self.ctx.wake = self._wake
         self.install_signals = install_signals
         self._cond = threading.Condition()
@@ -368,7 +380,8 @@ class Runner:
         for key, msg in publications:
             try:
                 payload = _payload(msg)
-                self.bus.publish(key, payload, latest_only=isinstance(msg, messages.Frame))
+                latest_only = isinstance(msg, messages.Frame) and not self.ctx.reliable_frames
+                self.bus.publish(key, payload, latest_only=latest_only)
             except Exception as exc:  # a bad key or a closed session must not kill the loop
                 self.ctx._count_error(key, "handler_errors", f"publish failed: {exc}")
                 continue
@@ -382,6 +395,11 @@ class Runner:
             previous[sig] = signal.getsignal(sig)
             signal.signal(sig, lambda *_: self.request_stop(0))
         return previous
+
+
+def is_operator(obj: Any) -> bool:
+    """True for instances of classes defined under the ``operators`` package."""
+    return type(obj).__module__.split(".")[0] == "operators"
 
 
 def _payload(msg: Any) -> bytes:

@@ -86,3 +86,43 @@ def test_liveliness_token_follows_the_runner(make_bus):
     runner.request_stop()
     thread.join(10)
     assert changed.wait(lambda: seen.get(key) is False)
+
+
+class TwoKeys:
+    role = "two-keys"
+
+    def __init__(self):
+        self.seen: list[int] = []
+        self.changed = Signal()
+
+    def setup(self, ctx):
+        ctx.subscribe(K.status("r1"), m.Status, self.on_msg)
+        ctx.subscribe(K.goal("r1"), m.Goal, self.on_msg)
+
+    def on_msg(self, key, msg):
+        self.seen.append(msg.stamp_ns)
+        self.changed.update()
+
+
+def test_order_holds_across_keys_from_one_publisher(make_bus):
+    op = TwoKeys()
+    runner = Runner(op, make_bus(), keys=K, ident="o1", install_signals=False)
+    thread = threading.Thread(target=runner.run)
+    thread.start()
+    try:
+        assert runner.started.wait(10)
+        pub = make_bus()
+        assert pub.wait_for_subscribers(K.status("r1"), 10)
+        assert pub.wait_for_subscribers(K.goal("r1"), 10)
+        for i in range(600):
+            if i % 2:
+                pub.publish(K.goal("r1"), m.encode(m.Goal("r1", "3", 0, 0, stamp_ns=i)),
+                            latest_only=False)
+            else:
+                pub.publish(K.status("r1"), m.encode(m.Status("r1", i, "idle")),
+                            latest_only=False)
+        assert op.changed.wait(lambda: len(op.seen) == 600, timeout=20)
+        assert op.seen == list(range(600))
+    finally:
+        runner.request_stop()
+        thread.join(10)

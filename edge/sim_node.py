@@ -1,0 +1,317 @@
+"""``relay run sim SCENARIO``: the simulated building as a process on the bus.
+
+It stands in for every camera edge and for the robot edge at once, on exactly their keys:
+
+* frames: each camera publishes :class:`Frame` on ``<prefix>/cam/<cam>/frame`` at its own
+  frame rate, stamped with the *simulated* capture time;
+* commands: the robot takes :class:`CmdVel` on ``<prefix>/robot/<rid>/cmd_vel`` through the
+  same :class:`SafetyGovernor` (speed limits, 0.5 s watchdog) a real robot edge uses, after
+  a configurable command latency;
+* ground truth goes only to ``<prefix>/sim/**`` (``sim/truth`` with every frame tick,
+  ``sim/collision`` on contact), for scoring and tests. The system never reads it.
+
+Clocks:
+
+* ``realtime``: simulated time follows the wall clock; frames come at each camera's rate.
+* ``fast``: simulated time runs as fast as the pipeline keeps up, in lockstep. After the
+  frames of one tick are published the simulator waits (at most ``step_timeout_s`` of wall
+  time, counted when exceeded) until (a) every published frame that has a subscriber has
+  its :class:`Detection` (same camera and seq), and (b) while the robot's :class:`Status`
+  says it is being driven, a :class:`CmdVel` from the camera in control stamped at or after
+  the tick has arrived whenever that camera was in the tick. Then physics advances to the
+  next tick. Commands take effect ``command_latency_s`` of simulated time after they
+  arrive, so with one seed two runs produce the same trajectory. Frames are published
+  reliably in this mode (lockstep already keeps at most one tick in flight).
+
+  Engagement counts from the tick after the status arrives, so whoever drives announces
+  ``driving`` at least one frame before its first command (the planner does, with the
+  plan); the runtime keeps the arrival order across keys, so a status sent before a
+  detection is seen before it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from edge.drivers.base import GovernorConfig, SafetyGovernor
+from edge.sim.render import encode_jpeg
+from edge.sim.scenario import SCENARIO_DIR, load_scenario, shipped_scenarios
+from edge.sim.world import World
+from relay import runtime
+from relay.config import setting
+from relay.keys import check_name
+from relay.messages import (
+    CmdVel,
+    Detection,
+    Frame,
+    SimCameraTruth,
+    SimCollision,
+    SimTruth,
+    Status,
+)
+
+CLOCKS = ("realtime", "fast")
+ENGAGED_STATES = ("driving", "handover")
+CONTROL_PERIOD_NS = 10_000_000  # governor/physics control step: 10 ms
+
+
+def resolve_scenario(name: str) -> Path:
+    """A path, or the name of a shipped scenario (``default``, ``two_rooms``, ...)."""
+    path = Path(name)
+    if path.is_file() or (SCENARIO_DIR / f"{name}.json5").is_file():
+        return path if path.is_file() else SCENARIO_DIR / f"{name}.json5"
+    known = ", ".join(p.stem for p in shipped_scenarios())
+    raise ValueError(f"scenario {name!r} is neither a file nor a shipped scenario ({known})")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    scenario: str = setting("default", "scenario file, or a shipped scenario's name")
+    robot: str = setting("tb2", "robot id (its cmd_vel key)")
+    clock: str = setting("realtime", "realtime | fast (lockstep with the pipeline)")
+    seed: int | None = setting(None, "random seed (default: the scenario's)")
+    cameras: tuple[str, ...] = setting((), "publish only these cameras (default: all)")
+    command_latency_s: float = setting(0.05, "delay before a command acts (s, sim time)")
+    watchdog_s: float = setting(0.5, "stop the base after this long without commands (s)")
+    step_timeout_s: float = setting(2.0, "fast clock: longest wall wait for the pipeline (s)")
+    duration_s: float = setting(0.0, "stop after this much simulated time (s); 0 = never")
+    start: tuple[float, ...] = setting((), "start pose x y theta_deg (m, m, deg)")
+    publish_truth: bool = setting(True, "publish ground truth under <prefix>/sim/")
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot id")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        for name in ("command_latency_s", "duration_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 s")
+        if self.watchdog_s <= 0 or self.step_timeout_s <= 0:
+            raise ValueError("watchdog_s and step_timeout_s must be > 0 s")
+        if self.start and len(self.start) != 3:
+            raise ValueError("start needs three numbers: x (m) y (m) theta (deg)")
+
+
+class SimNode:
+    role = "sim"
+
+    def __init__(self, settings: SimSettings, world: World | None = None,
+                 wall_clock=time.monotonic) -> None:
+        self.settings = settings
+        self.world = world or World.from_scenario(
+            load_scenario(resolve_scenario(settings.scenario)), settings.seed)
+        unknown = sorted(set(settings.cameras) - set(self.world.camera_ids))
+        if unknown:
+            raise ValueError(f"unknown camera(s) {', '.join(unknown)}; this scenario has "
+                             f"{', '.join(self.world.camera_ids)}")
+        self.cams = list(settings.cameras or self.world.camera_ids)
+        if settings.start:
+            x, y, theta_deg = settings.start
+            self.world.place_robot(x, y, math.radians(theta_deg))
+        spec = self.world.scenario.robot
+        self.governor = SafetyGovernor(GovernorConfig(
+            max_linear=spec.max_linear, max_angular=spec.max_angular,
+            timeout_s=settings.watchdog_s))
+        self.wall_clock = wall_clock
+        self.seq = dict.fromkeys(self.cams, 0)
+        self.period_ns = {c: round(1e9 / self.world.camera(c).fps) for c in self.cams}
+        self.next_frame_ns = dict.fromkeys(self.cams, self.world.time_ns)
+        self.pending_cmds: list[tuple[int, CmdVel]] = []  # (apply at sim ns, command)
+        self.last_cmd_seq: dict[str, int] = {}
+        self.next_control_ns = self.world.time_ns
+        self.reported_collisions = 0
+        self.engaged = False
+        self.control_cam = ""
+        # fast clock barrier
+        self.awaiting: set[tuple[str, int]] = set()
+        self.await_cmd_from: int | None = None  # tick stamp a command must reach
+        self.barrier_since = 0.0
+        self.lockstep_timeouts = 0
+        self.ticks = 0
+        self.wall_start: float | None = None
+        self.first_pump_wall: float | None = None
+
+    # --- wiring --------------------------------------------------------------------------
+    def setup(self, ctx: runtime.Context) -> None:
+        self.ctx = ctx
+        k = ctx.keys
+        ctx.subscribe(k.cmd_vel(self.settings.robot), CmdVel, self.on_cmd_vel)
+        ctx.subscribe(k.status(self.settings.robot), Status, self.on_status)
+        if self.settings.clock == "fast":
+            ctx.reliable_frames = True  # lockstep paces the frames: losing one stalls a tick
+            ctx.subscribe(k.detection(), Detection, self.on_detection)
+            ctx.every(0.0005, self.pump_fast)
+        else:
+            ctx.every(0.005, self.pump_realtime)
+
+    def on_start(self) -> None:
+        if self.settings.clock != "fast":
+            return
+        # Give an already running pipeline the chance to be seen before the first tick, so
+        # that tick is awaited like every other (a pipeline that joins later is awaited from
+        # the tick after it is seen).
+        deadline = self.wall_clock() + self.settings.step_timeout_s
+        for cam in self.cams:
+            remaining = max(0.0, deadline - self.wall_clock())
+            if not self.ctx.wait_for_subscribers(self.ctx.keys.frame(cam), remaining):
+                self.ctx.log.info("no subscriber for camera %s yet; not waiting for it", cam)
+
+    def on_stop(self) -> None:
+        wall = self.wall_clock() - self.first_pump_wall if self.first_pump_wall else 0.0
+        self.ctx.log.info("simulated %.2f s in %.2f s wall: %d ticks, %d lockstep timeouts",
+                          self.world.time_ns / 1e9, wall, self.ticks, self.lockstep_timeouts)
+
+    # --- inputs --------------------------------------------------------------------------
+    def on_cmd_vel(self, key: str, cmd: CmdVel) -> None:
+        if cmd.robot != self.settings.robot:
+            raise ValueError(f"command for robot {cmd.robot!r} on {key}")
+        sender = cmd.cam or "?"
+        if cmd.seq <= self.last_cmd_seq.get(sender, -1):
+            return  # a stale or repeated command from the same controller
+        self.last_cmd_seq[sender] = cmd.seq
+        apply_at = self.world.time_ns + round(self.settings.command_latency_s * 1e9)
+        self.pending_cmds.append((apply_at, cmd))
+        self.control_cam = cmd.cam
+        if self.await_cmd_from is not None and cmd.stamp_ns >= self.await_cmd_from:
+            self.await_cmd_from = None
+
+    def on_status(self, key: str, status: Status) -> None:
+        # Engagement counts from the next tick on (see the module docstring).
+        self.engaged = status.state in ENGAGED_STATES
+        if self.engaged:
+            self.control_cam = status.cam or self.control_cam
+        else:
+            self.await_cmd_from = None
+
+    def on_detection(self, key: str, det: Detection) -> None:
+        self.awaiting.discard((det.cam, det.seq))
+
+    # --- clocks --------------------------------------------------------------------------
+    def pump_realtime(self):
+        now = self.wall_clock()
+        if self.wall_start is None:
+            self.wall_start = now - self.world.time_ns / 1e9
+        target_ns = round((now - self.wall_start) * 1e9)
+        return self._advance_to(target_ns)
+
+    def pump_fast(self):
+        self.first_pump_wall = self.first_pump_wall or self.wall_clock()
+        if self.awaiting or self.await_cmd_from is not None:
+            if self.wall_clock() - self.barrier_since < self.settings.step_timeout_s:
+                return None
+            self.lockstep_timeouts += 1
+            if self.lockstep_timeouts <= 3 or self.lockstep_timeouts % 100 == 0:
+                self.ctx.log.warning(
+                    "lockstep timeout #%d at t=%.2f s: still waiting for %s%s",
+                    self.lockstep_timeouts, self.world.time_ns / 1e9,
+                    sorted(self.awaiting) or "", " and a command" if self.await_cmd_from
+                    is not None else "")
+            self.awaiting.clear()
+            self.await_cmd_from = None
+        target_ns = min(self.next_frame_ns.values())
+        out = self._advance_to(target_ns)
+        self.barrier_since = self.wall_clock()
+        return out
+
+    # --- simulation ----------------------------------------------------------------------
+    def _advance_to(self, target_ns: int) -> list:
+        """Step physics to ``target_ns`` and publish every frame that falls due."""
+        out: list = []
+        world = self.world
+        while True:
+            due_cams = [c for c in self.cams if self.next_frame_ns[c] <= world.time_ns]
+            if due_cams:
+                out.extend(self._publish_tick(due_cams))
+            if world.time_ns >= target_ns:
+                break
+            next_event = min(target_ns, self.next_control_ns, min(self.next_frame_ns.values()),
+                             *(t for t, _ in self.pending_cmds))
+            next_event = max(next_event, world.time_ns + 1)
+            if world.time_ns >= self.next_control_ns or any(
+                    t <= world.time_ns for t, _ in self.pending_cmds):
+                self._control()
+            world.step((next_event - world.time_ns) / 1e9)
+            world.time_ns = next_event  # integer schedule: no float drift
+            if self._stop_due():
+                break
+        out.extend(self._collisions())
+        return out
+
+    def _control(self) -> None:
+        now_ns = self.world.time_ns
+        due = [c for t, c in self.pending_cmds if t <= now_ns]
+        self.pending_cmds = [(t, c) for t, c in self.pending_cmds if t > now_ns]
+        for cmd in due:
+            self.governor.command(cmd.v, cmd.w, now_ns / 1e9)
+        v, w, _stopped = self.governor.output(now_ns / 1e9)
+        self.world.set_command(v, w)
+        while self.next_control_ns <= now_ns:
+            self.next_control_ns += CONTROL_PERIOD_NS
+
+    def _stop_due(self) -> bool:
+        limit = self.settings.duration_s
+        if limit and self.world.time_ns >= round(limit * 1e9):
+            self.ctx.log.info("simulated %.1f s; stopping", self.world.time_ns / 1e9)
+            self.ctx.stop(0)
+            return True
+        return False
+
+    def _publish_tick(self, cams: list[str]) -> list:
+        world, keys = self.world, self.ctx.keys
+        stamp = world.time_ns
+        quality = world.scenario.sensor.jpeg_quality
+        out = []
+        truths = []
+        tick_cams = set()
+        for cam in cams:
+            model = world.camera(cam)
+            jpeg = encode_jpeg(world.render(cam), quality)
+            frame = Frame(cam=cam, seq=self.seq[cam], stamp_ns=stamp, width=model.width,
+                          height=model.height, jpeg=jpeg)
+            key = keys.frame(cam)
+            if self.settings.clock == "fast" and self.ctx.has_subscribers(key):
+                self.awaiting.add((cam, frame.seq))
+            out.append((key, frame))
+            tick_cams.add(cam)
+            self.seq[cam] += 1
+            self.next_frame_ns[cam] += self.period_ns[cam]
+            if self.settings.publish_truth:
+                t = world.truth(cam)
+                truths.append(SimCameraTruth(
+                    cam=cam, visible=t.visible, visible_fraction=float(t.visible_fraction),
+                    bbox=tuple(map(float, t.bbox)) if t.bbox else None,
+                    center=tuple(map(float, t.center)) if t.center else None,
+                    heading=float(t.heading_img) if t.heading_img is not None else None))
+        if (self.settings.clock == "fast" and self.engaged and self.control_cam in tick_cams):
+            self.await_cmd_from = stamp
+        if self.settings.publish_truth:
+            out.append((keys.sim("truth"), SimTruth(
+                robot=self.settings.robot, stamp_ns=stamp,
+                pose=tuple(map(float, world.robot_pose())),
+                velocity=tuple(map(float, world.robot_velocity())), cams=tuple(truths),
+                collisions=len(world.collisions))))
+        self.ticks += 1
+        return out
+
+    def _collisions(self) -> list:
+        new = self.world.collisions[self.reported_collisions:]
+        self.reported_collisions = len(self.world.collisions)
+        out = []
+        for c in new:
+            self.ctx.log.warning("collision at t=%.2f s with %s", c.time_ns / 1e9, c.obstacle)
+            if self.settings.publish_truth:
+                out.append((self.ctx.keys.sim("collision"), SimCollision(
+                    robot=self.settings.robot, stamp_ns=c.time_ns,
+                    pose=tuple(map(float, c.pose)), obstacle=c.obstacle)))
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and not argv[0].startswith("-"):  # `relay run sim SCENARIO [...]`
+        argv = ["--scenario", argv[0], *argv[1:]]
+    return runtime.main(SimNode, argv, role="sim", settings=SimSettings, description=__doc__)
