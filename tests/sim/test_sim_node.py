@@ -179,3 +179,23 @@ def test_unknown_scenario_and_camera(make_room):
         SimNode(SimSettings(scenario="atlantis"))
     with pytest.raises(ValueError, match="unknown camera"):
         SimNode(SimSettings(cameras=("zz",)), world=World.from_scenario(make_room()))
+
+
+def test_realtime_clock_follows_the_wall_clock_with_command_latency(make_room):
+    wall = FakeWall()
+    world = World.from_scenario(make_room())
+    sim = SimNode(SimSettings(clock="realtime", command_latency_s=0.2), world=world,
+                  wall_clock=wall)
+    h = OperatorHarness(sim)
+    out = h.tick("pump_realtime")  # t = 0: the first frame
+    assert [msg.seq for k, msg in out if k == K.frame("c")] == [0]
+    h.send(K.cmd_vel("tb2"), cmd(0, 0.3))
+    wall.t += 0.25
+    out = h.tick("pump_realtime")
+    assert [msg.stamp_ns for k, msg in out if k == K.frame("c")] == [100_000_000, 200_000_000]
+    assert sim.world.time_ns == 250_000_000
+    # The command arrived at t = 0 and acts from t = 0.2 s: 0.05 s of ramp at 0.6 m/s^2.
+    assert sim.world.robot_pose()[0] - 2.0 == pytest.approx(0.5 * 0.6 * 0.05**2, abs=2e-4)
+    wall.t += 0.04
+    out = h.tick("pump_realtime")  # no frame falls due before t = 0.3 s
+    assert [k for k, _ in out if k == K.frame("c")] == [] and sim.world.time_ns == 290_000_000
