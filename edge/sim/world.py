@@ -89,6 +89,7 @@ class World:
         if hit is not None:
             raise ScenarioError(f"robot.start: pose collides with {hit}")
         self._reachable_cache: np.ndarray | None = None
+        self._connected_cache: np.ndarray | None = None
         self._viewable: dict[str, np.ndarray] = {}
 
     @classmethod
@@ -256,6 +257,26 @@ class World:
         floor = view.surface == FLOOR
         iy, ix = self.floor_map.index(view.points[..., 0], view.points[..., 1])
         return np.where(floor & self._reachable()[iy, ix], 255, 0).astype(np.uint8)
+
+    def floor_mask(self, cam_id: str) -> np.ndarray:
+        """uint8 HxW, 255 where the pixel shows floor connected to the robot's start through
+        obstacle-free floor, *not* eroded by the robot radius.
+
+        This is what an image segmenter can see of the drivable floor (scoring only).
+        :meth:`drivable_mask` is this minus the band next to walls and furniture where the
+        robot centre cannot go, a band invisible in the image and metric in the world.
+        """
+        if self._connected_cache is None:
+            fm = self.floor_map
+            free = ((fm.room >= 0) & (fm.clearance > 0)).astype(np.uint8)
+            _, labels = cv2.connectedComponents(free, connectivity=8)
+            iy, ix = fm.index(np.array(self.scenario.start_pose.x),
+                              np.array(self.scenario.start_pose.y))
+            self._connected_cache = (labels == labels[iy, ix]) & (free > 0)
+        view = self.static_view(cam_id)
+        iy, ix = self.floor_map.index(view.points[..., 0], view.points[..., 1])
+        floor = (view.surface == FLOOR) & self._connected_cache[iy, ix]
+        return np.where(floor, 255, 0).astype(np.uint8)
 
     def viewable_positions(self, cam_id: str, step: float = 0.05,
                            margin_px: float = 4.0) -> np.ndarray:
