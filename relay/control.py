@@ -1,0 +1,173 @@
+"""PD heading controller in image space: detection + field -> (v, w) for the robot base.
+
+Per detection (centre ``(u, v)`` px, image heading ``atan2(dv, du)`` rad with ``u`` right and
+``v`` down, capture ``stamp_ns``) the desired heading is the field's descent direction at the
+centre; the heading error ``e = wrap(desired - heading)`` in (-pi, pi] drives a PD law on the
+angular velocity while the linear velocity is constant (the paper's controller).
+
+Sign: a camera looking down at the floor sees the floor as a rotated, scaled copy, but with
+``v`` pointing down the image is *mirrored* relative to the usual counter-clockwise-positive
+floor frame: a robot turning counter-clockwise seen from above (``w > 0``) turns clockwise in
+``(u, v)`` (its image heading decreases). So ``d(image heading)/dt = image_yaw_sign * w`` with
+``image_yaw_sign = -1`` for such a camera, and the law is ``w = image_yaw_sign * PD(e)``
+(``sign**2 = 1``). A camera whose image is mirrored again (seen from below, through a mirror,
+or flipped by the driver) needs ``+1``.
+
+Derivatives use detection stamps only, never the wall clock: the first step, a step after a
+gap longer than ``max_dt_s`` and a step with the same stamp as the last have no D term; a
+stamp older than the last one is stale and returns the previous command unchanged.
+
+Guards against the paper's failure modes (``guard=True``): linear speed scales with
+``cos`` of the heading error down to 0 at ``turn_in_place_rad`` (turn on the spot), with the
+distance to the goal inside ``slowdown_radius_px`` (so the turning radius shrinks with the
+distance and the robot cannot orbit the goal), and with the clearance near obstacles (no
+wide arcs into walls after an overshoot). ``guard=False`` is the paper's constant-speed law.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+from relay.config import setting
+from relay.field import Field
+
+__all__ = ["ControlCommand", "ControllerSettings", "HeadingController", "wrap_angle"]
+
+Status = Literal["driving", "turning", "reached", "unreachable", "stale"]
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` (rad) wrapped to (-pi, pi]."""
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSettings:
+    """Gains, speeds and radii of the heading controller (validated on construction)."""
+
+    kp: float = setting(2.0, "proportional gain; rad/s of w per rad of heading error")
+    kd: float = setting(0.1, "derivative gain; rad/s of w per rad/s of error rate (s)")
+    linear_speed: float = setting(0.2, "cruise linear speed v; m/s")
+    max_angular_speed: float = setting(1.5, "|w| limit of the base; rad/s")
+    goal_radius_px: float = setting(4.0, "stop and report reached within this image distance; px")
+    image_yaw_sign: int = setting(
+        -1, "d(image heading)/dt per unit w: -1 for a camera looking down at the floor "
+            "with v pointing down (see module docstring), +1 for a mirrored image")
+    guard: bool = setting(True, "enable the slow-down guards (False = the paper's law)")
+    slowdown_radius_px: float = setting(
+        60.0, "inside this distance to the goal v scales down linearly; px")
+    min_speed_fraction: float = setting(
+        0.1, "floor of the goal and clearance slow-down factors (keeps the robot moving)")
+    turn_in_place_rad: float = setting(
+        1.0, "heading error (rad) at and above which v = 0 (turn on the spot)")
+    clearance_slowdown_px: float = setting(
+        20.0, "below this clearance to obstacles v scales down linearly; px (0 = off)")
+    max_dt_s: float = setting(
+        1.0, "stamp gap (s) beyond which the D term restarts (no derivative over gaps)")
+
+    def __post_init__(self) -> None:
+        positive = ("linear_speed", "max_angular_speed", "goal_radius_px", "max_dt_s")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
+        for name in ("kp", "kd", "clearance_slowdown_px"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.kp == 0 and self.kd == 0:
+            raise ValueError("kp and kd cannot both be 0")
+        if self.image_yaw_sign not in (-1, 1):
+            raise ValueError("image_yaw_sign must be -1 or +1")
+        if not (math.isfinite(self.slowdown_radius_px)
+                and self.slowdown_radius_px >= self.goal_radius_px):
+            raise ValueError("slowdown_radius_px must be >= goal_radius_px")
+        if not 0 < self.min_speed_fraction <= 1:
+            raise ValueError("min_speed_fraction must be in (0, 1]")
+        if not 0 < self.turn_in_place_rad <= math.pi:
+            raise ValueError("turn_in_place_rad must be in (0, pi]")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlCommand:
+    """One controller output: ``v`` (m/s), ``w`` (rad/s, counter-clockwise seen from above
+    the floor positive) and what led to them (angles in rad, image convention)."""
+
+    v: float
+    w: float
+    status: Status
+    stamp_ns: int
+    distance_px: float  # straight image distance to the goal
+    heading_error: float | None = None  # wrap(desired - detected) in image space
+    desired_heading: float | None = None  # atan2(dv, du) of the field's descent direction
+
+    @property
+    def reached(self) -> bool:
+        return self.status == "reached"
+
+
+class HeadingController:
+    """Stateful PD law; one instance per robot and camera (state = last error and stamp)."""
+
+    def __init__(self, settings: ControllerSettings | None = None) -> None:
+        self.settings = settings or ControllerSettings()
+        self._last_stamp: int | None = None
+        self._last_error: float | None = None
+        self._last: ControlCommand | None = None
+
+    def reset(self) -> None:
+        """Forget the derivative state (new target, new camera, robot re-acquired)."""
+        self._last_stamp = self._last_error = self._last = None
+
+    def step(self, center: tuple[float, float], heading: float, stamp_ns: int,
+             field: Field) -> ControlCommand:
+        """Command for one detection at ``center`` (px) with image ``heading`` (rad)."""
+        s = self.settings
+        if self._last_stamp is not None and stamp_ns < self._last_stamp and self._last:
+            return dataclasses.replace(self._last, status="stale")
+        u, v = float(center[0]), float(center[1])
+        dist = field.goal_distance(u, v)
+        if dist <= s.goal_radius_px:
+            return self._hold(ControlCommand(0.0, 0.0, "reached", stamp_ns, dist))
+        direction = field.direction(u, v)
+        if direction is None:  # outside the image or not connected to the goal
+            return self._hold(ControlCommand(0.0, 0.0, "unreachable", stamp_ns, dist))
+        desired = math.atan2(direction[1], direction[0])
+        error = wrap_angle(desired - heading)
+
+        rate = 0.0
+        if self._last_stamp is not None and self._last_error is not None:
+            dt = (stamp_ns - self._last_stamp) * 1e-9
+            if 0.0 < dt <= s.max_dt_s:  # equal stamps or a gap: no derivative this step
+                rate = wrap_angle(error - self._last_error) / dt
+        w = s.image_yaw_sign * (s.kp * error + s.kd * rate)
+        w = max(-s.max_angular_speed, min(s.max_angular_speed, w))
+
+        v_cmd = s.linear_speed * (self._speed_factor(error, dist, field.clearance(u, v))
+                                  if s.guard else 1.0)
+        status: Status = "driving" if v_cmd > 0 else "turning"
+        self._last_stamp, self._last_error = stamp_ns, error
+        self._last = ControlCommand(v_cmd, w, status, stamp_ns, dist, error, desired)
+        return self._last
+
+    def _hold(self, cmd: ControlCommand) -> ControlCommand:
+        self._last_stamp, self._last_error, self._last = cmd.stamp_ns, None, cmd
+        return cmd
+
+    def _speed_factor(self, error: float, dist: float, clearance: float) -> float:
+        """Fraction of the cruise speed (0..1) from heading error, goal distance, clearance."""
+        s = self.settings
+        c_thr = math.cos(s.turn_in_place_rad)
+        # cos-shaped: ~1 for small errors, 0 at and beyond the turn-in-place threshold.
+        heading = max(0.0, (math.cos(error) - c_thr) / (1.0 - c_thr)) \
+            if s.turn_in_place_rad < math.pi else 0.5 * (1.0 + math.cos(error))
+        goal = max(s.min_speed_fraction, min(1.0, dist / s.slowdown_radius_px))
+        near = 1.0
+        if s.clearance_slowdown_px > 0:
+            near = max(s.min_speed_fraction, min(1.0, clearance / s.clearance_slowdown_px))
+        return heading * goal * near

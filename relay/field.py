@@ -1,0 +1,601 @@
+"""Image-space navigation fields for steering a robot inside one camera's image.
+
+Conventions (every function here): pixel coordinates are ``(u, v)`` with ``u`` to the right
+and ``v`` down, the centre of pixel ``(col, row)`` at ``(col, row)``; arrays are indexed
+``[v, u]``. A drivable mask is ``HxW`` uint8, 255 where the robot centre may stand; every
+other value is an obstacle, and so is everything outside the image.
+
+Two fields share :class:`Field`:
+
+* :class:`PotentialField` is the paper's (Sec. "Low-Level Planner & Controller"):
+  ``U = w_att * sqrt(|p - goal|) + w_rep * R(p)`` with ``R = 1 / d_obs`` where the distance to
+  the nearest obstacle ``d_obs < cutoff`` and 0 beyond. It has local minima (a wall between
+  robot and goal) and orbits (a radial field far from obstacles), which is what the paper
+  reports as its failure modes.
+* :class:`GeodesicField` is the fix the paper names as future work: the travel cost from each
+  pixel to the goal inside the drivable region (a minimum-cost path on a 16-connected grid,
+  cost per unit length ``1 + k * max(0, 1/clearance - 1/cutoff)`` so paths keep off walls).
+  Its only minimum is the goal, so it routes around corners such as an L-shaped corridor.
+
+Neither imports transport or visualisation code; operators wrap them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from abc import ABC, abstractmethod
+from functools import cache
+from typing import Final
+
+import cv2
+import numpy as np
+
+from relay.config import setting
+
+__all__ = [
+    "Field",
+    "FieldError",
+    "GeodesicField",
+    "GeodesicSettings",
+    "GoalNotDrivableError",
+    "GoalOutsideImageError",
+    "InvalidMaskError",
+    "PotentialField",
+    "PotentialSettings",
+    "clearance_map",
+    "make_field",
+]
+
+Points = np.ndarray  # (N, 2) float, rows (u, v) in px
+
+_GOAL_EPS_PX: Final = 0.5  # closer than this the descent direction is undefined (None)
+_SEED_CELLS: Final = 2.5  # goal neighbourhood seeded / steered straight, in solver cells
+_RTOL: Final = 1e-3  # solver stops once a sweep improves no value by more than 0.1 %
+_BIG: Final = 1e8  # stands in for an infinite edge cost inside prefix sums (see _sweep)
+
+
+class FieldError(ValueError):
+    """A field cannot be built from this mask and goal; the message says why."""
+
+
+class InvalidMaskError(FieldError):
+    """The drivable mask is not a 2-D uint8 array with at least one drivable pixel."""
+
+
+class GoalOutsideImageError(FieldError):
+    """The goal pixel lies outside the image."""
+
+
+class GoalNotDrivableError(FieldError):
+    """The goal pixel is an obstacle in the drivable mask."""
+
+
+# --------------------------------------------------------------------------------- settings
+
+
+@dataclasses.dataclass(frozen=True)
+class PotentialSettings:
+    """Weights of the paper's potential field, per camera (validated on construction)."""
+
+    attractive_weight: float = setting(
+        1.0, "weight of sqrt(distance to goal in px); value units per sqrt(px)")
+    repulsive_weight: float = setting(
+        40.0, "weight of 1/(distance to nearest obstacle in px); value units times px")
+    repulsive_cutoff_px: float = setting(
+        30.0, "obstacles farther than this (px) exert no repulsion")
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.attractive_weight) and self.attractive_weight > 0):
+            raise ValueError("attractive_weight must be finite and > 0")
+        if not (math.isfinite(self.repulsive_weight) and self.repulsive_weight >= 0):
+            raise ValueError("repulsive_weight must be finite and >= 0")
+        if not (math.isfinite(self.repulsive_cutoff_px) and self.repulsive_cutoff_px > 1):
+            raise ValueError("repulsive_cutoff_px must be finite and > 1 px")
+
+
+@dataclasses.dataclass(frozen=True)
+class GeodesicSettings:
+    """Parameters of the geodesic field, per camera (validated on construction)."""
+
+    downscale: int = setting(
+        4, "solve on a grid this many px per cell (1, 2, 4 or 8); refined automatically "
+           "where the coarse grid would close a passage the full mask has")
+    clearance_weight_px: float = setting(
+        6.0, "k in cost = 1 + k*max(0, 1/clearance - 1/cutoff); px; 0 = shortest paths")
+    clearance_cutoff_px: float = setting(
+        40.0, "clearance (px) beyond which travel costs no extra")
+    lookahead_px: float = setting(
+        4.0, "a direction whose point this far ahead (px) is an obstacle is turned aside")
+
+    def __post_init__(self) -> None:
+        if self.downscale not in (1, 2, 4, 8):
+            raise ValueError("downscale must be 1, 2, 4 or 8")
+        if not (math.isfinite(self.clearance_weight_px) and self.clearance_weight_px >= 0):
+            raise ValueError("clearance_weight_px must be finite and >= 0")
+        if not (math.isfinite(self.clearance_cutoff_px) and self.clearance_cutoff_px > 1):
+            raise ValueError("clearance_cutoff_px must be finite and > 1 px")
+        if not (math.isfinite(self.lookahead_px) and 0 < self.lookahead_px <= 50):
+            raise ValueError("lookahead_px must be in (0, 50] px")
+
+
+# ---------------------------------------------------------------------------------- helpers
+
+
+def _check_inputs(mask: np.ndarray, goal: tuple[float, float]) -> tuple[np.ndarray, float, float]:
+    if not isinstance(mask, np.ndarray) or mask.ndim != 2 or mask.dtype != np.uint8:
+        raise InvalidMaskError("drivable mask must be a 2-D uint8 array (255 = drivable)")
+    h, w = mask.shape
+    if h < 2 or w < 2:
+        raise InvalidMaskError(f"drivable mask too small: {w}x{h}")
+    u, v = float(goal[0]), float(goal[1])
+    if not (math.isfinite(u) and math.isfinite(v)):
+        raise GoalOutsideImageError(f"goal ({u}, {v}) is not finite")
+    if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+        raise GoalOutsideImageError(f"goal ({u:.1f}, {v:.1f}) is outside the {w}x{h} image")
+    if mask[round(v), round(u)] != 255:
+        raise GoalNotDrivableError(f"goal ({u:.1f}, {v:.1f}) is on an obstacle of the mask")
+    return (mask == 255).astype(np.uint8), u, v
+
+
+def clearance_map(free: np.ndarray) -> np.ndarray:
+    """Euclidean distance (px, float32) from each pixel to the nearest obstacle pixel or to
+    just outside the image border; 0 on obstacles. ``free`` is 0/1 or 0/255 uint8."""
+    padded = cv2.copyMakeBorder(free, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
+def _bilinear(arr: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample ``arr[y, x]`` bilinearly at float coordinates (clamped to the array)."""
+    h, w = arr.shape
+    x = np.clip(x, 0.0, w - 1.0)
+    y = np.clip(y, 0.0, h - 1.0)
+    x0 = np.minimum(x.astype(np.intp), w - 2) if w > 1 else np.zeros_like(x, np.intp)
+    y0 = np.minimum(y.astype(np.intp), h - 2) if h > 1 else np.zeros_like(y, np.intp)
+    fx, fy = x - x0, y - y0
+    a, b = arr[y0, x0], arr[y0, x0 + 1]
+    c, d = arr[y0 + 1, x0], arr[y0 + 1, x0 + 1]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def _as_points(points: np.ndarray | list[tuple[float, float]]) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError("points must have shape (N, 2) with rows (u, v)")
+    return p
+
+
+def _pixel_index(mask: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inside-image flags, row, col) of the pixels containing points ``p``."""
+    h, w = mask.shape
+    col = np.rint(p[:, 0]).astype(np.intp)
+    row = np.rint(p[:, 1]).astype(np.intp)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h) & np.isfinite(p).all(axis=1)
+    return inside, np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)
+
+
+def _is_free(free: np.ndarray, p: np.ndarray) -> np.ndarray:
+    inside, row, col = _pixel_index(free, p)
+    return inside & (free[row, col] > 0)
+
+
+# ------------------------------------------------------------------------------ interface
+
+
+class Field(ABC):
+    """An image-space navigation field towards one goal pixel.
+
+    ``value`` decreases towards the goal; ``direction`` is the unit descent vector (du, dv)
+    in image coordinates, ``None`` at the goal (closer than 0.5 px), outside the image or
+    where the goal cannot be reached. Coordinates are sub-pixel and sampled bilinearly.
+    """
+
+    def __init__(self, free: np.ndarray, goal: tuple[float, float]) -> None:
+        self._free = free  # HxW uint8, 1 = drivable
+        self.goal: tuple[float, float] = goal
+        self.clearance_px: np.ndarray = clearance_map(free)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the image in px."""
+        return self._free.shape  # type: ignore[return-value]
+
+    @property
+    def free(self) -> np.ndarray:
+        """HxW bool, True where drivable."""
+        return self._free > 0
+
+    @property
+    @abstractmethod
+    def values(self) -> np.ndarray:
+        """HxW float array of field values for visualisation (inf where unreachable)."""
+
+    @abstractmethod
+    def values_at(self, points: np.ndarray) -> np.ndarray:
+        """Field values at (N, 2) points (u, v); inf outside the image or unreachable."""
+
+    @abstractmethod
+    def directions(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) unit descent vectors (du, dv) at (N, 2) points (u, v); NaN rows where
+        :meth:`direction` would return ``None``."""
+
+    def value(self, u: float, v: float) -> float:
+        """Field value at pixel (u, v); inf outside the image or where unreachable."""
+        return float(self.values_at(np.array([[u, v]]))[0])
+
+    def direction(self, u: float, v: float) -> tuple[float, float] | None:
+        """Unit descent vector (du, dv) at (u, v), or None (goal, outside, unreachable)."""
+        d = self.directions(np.array([[u, v]], dtype=np.float64))[0]
+        return None if np.isnan(d[0]) else (float(d[0]), float(d[1]))
+
+    def clearance(self, u: float, v: float) -> float:
+        """Distance (px) from (u, v) to the nearest obstacle or image border; 0 outside."""
+        inside, row, col = _pixel_index(self._free, np.array([[u, v]], dtype=np.float64))
+        return float(self.clearance_px[row[0], col[0]]) if inside[0] else 0.0
+
+    def goal_distance(self, u: float, v: float) -> float:
+        """Straight-line image distance (px) from (u, v) to the goal."""
+        return math.hypot(u - self.goal[0], v - self.goal[1])
+
+
+# ------------------------------------------------------------------------ potential field
+
+
+class PotentialField(Field):
+    """The paper's attractive/repulsive potential field, without any fix.
+
+    ``U(p) = w_att * sqrt(r) + w_rep / d`` for ``d < cutoff`` (else ``w_att * sqrt(r)``),
+    ``r`` = px distance to the goal, ``d`` = px distance to the nearest obstacle or the image
+    border (clipped at 0.5 px so obstacles stay finite). The repulsion jumps by
+    ``w_rep / cutoff`` at the cutoff, as in the paper's description; the descent direction
+    uses the analytic gradient on each side, so the jump adds no spike. Descent direction is
+    ``-grad U`` normalised, with the attractive part evaluated exactly at the sub-pixel point.
+    """
+
+    def __init__(self, mask: np.ndarray, goal: tuple[float, float],
+                 settings: PotentialSettings | None = None) -> None:
+        free, u, v = _check_inputs(mask, goal)
+        super().__init__(free, (u, v))
+        self.settings = settings or PotentialSettings()
+        s = self.settings
+        d = np.maximum(self.clearance_px, 0.5)
+        inside = d < s.repulsive_cutoff_px
+        self._rep = np.where(inside, s.repulsive_weight / d, 0.0).astype(np.float32)
+        gy, gx = np.gradient(d)
+        k = np.where(inside, -s.repulsive_weight / (d * d), 0.0).astype(np.float32)
+        self._rep_gx = k * gx  # d(repulsion)/du, value units per px
+        self._rep_gy = k * gy
+        self._values: np.ndarray | None = None
+
+    @property
+    def values(self) -> np.ndarray:
+        if self._values is None:
+            h, w = self.shape
+            vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+            r = np.hypot(uu - self.goal[0], vv - self.goal[1])
+            self._values = self.settings.attractive_weight * np.sqrt(r) + self._rep
+        return self._values
+
+    def values_at(self, points: np.ndarray) -> np.ndarray:
+        p = _as_points(points)
+        inside, _, _ = _pixel_index(self._free, p)
+        r = np.hypot(p[:, 0] - self.goal[0], p[:, 1] - self.goal[1])
+        val = self.settings.attractive_weight * np.sqrt(r) + _bilinear(self._rep, p[:, 0], p[:, 1])
+        return np.where(inside, val, np.inf)
+
+    def directions(self, points: np.ndarray) -> np.ndarray:
+        p = _as_points(points)
+        inside, _, _ = _pixel_index(self._free, p)
+        du, dv = p[:, 0] - self.goal[0], p[:, 1] - self.goal[1]
+        r = np.hypot(du, dv)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # d sqrt(r)/dp = (p - g) / (2 r^1.5)
+            ka = self.settings.attractive_weight / (2.0 * r**1.5)
+            gx = ka * du + _bilinear(self._rep_gx, p[:, 0], p[:, 1])
+            gy = ka * dv + _bilinear(self._rep_gy, p[:, 0], p[:, 1])
+            n = np.hypot(gx, gy)
+            out = np.stack([-gx / n, -gy / n], axis=1)
+        bad = ~inside | (r < _GOAL_EPS_PX) | ~(n > 0)
+        out[bad] = np.nan
+        return out
+
+
+# ------------------------------------------------------------------------- geodesic solver
+
+# Steps (drow, dcol) of the 16-connected grid (each also taken backwards) and, for each,
+# the cells a straight segment crosses besides its ends, as offsets from the end cell; a
+# step is blocked when any of them is an obstacle, so paths never cut a corner.
+_STEPS: Final = (
+    ((0, 1), ()),
+    ((1, 0), ()),
+    ((1, 1), ((-1, 0), (0, -1))),
+    ((1, -1), ((-1, 0), (0, 1))),
+    ((1, 2), ((-1, -1), (0, -1))),
+    ((1, -2), ((-1, 1), (0, 1))),
+    ((2, 1), ((-1, -1), (-1, 0))),
+    ((2, -1), ((-1, 1), (-1, 0))),
+)
+
+
+@cache
+def _line_order(h: int, w: int, a: int, b: int) -> np.ndarray:
+    """Flat indices of all ``h*w`` grid cells ordered line by line along step (a, b), each
+    line in stepping order (cell ``t + 1`` is cell ``t`` plus (a, b))."""
+    rows, cols = np.mgrid[0:h, 0:w]
+    if a == 0:  # horizontal: one line per row, position = column
+        t, key = cols.ravel(), rows.ravel()
+    else:
+        t = (rows // a).ravel()
+        # c - b*t lies in [-|b|h, w + |b|h]: offset the residue classes of r mod a apart
+        key = ((rows % a) * (w + 2 * abs(b) * h + 1) + (cols - b * (rows // a))).ravel()
+    return np.lexsort((t, key)).astype(np.intp)
+
+
+def _shift(arr: np.ndarray, dr: int, dc: int, fill: float) -> np.ndarray:
+    """``out[r, c] = arr[r - dr, c - dc]`` (``fill`` where that is outside)."""
+    h, w = arr.shape
+    out = np.full_like(arr, fill)
+    out[max(dr, 0):h + min(dr, 0), max(dc, 0):w + min(dc, 0)] = \
+        arr[max(-dr, 0):h - max(dr, 0), max(-dc, 0):w - max(dc, 0)]
+    return out
+
+
+def _geodesic(cost: np.ndarray, seed: np.ndarray, max_sweeps: int = 100,
+              tol: float = 1e-6, rtol: float = 0.0) -> np.ndarray:
+    """Minimum travel cost from the seeded cells over a 16-connected grid.
+
+    ``cost`` (cost per cell length, inf = obstacle), ``seed`` (initial values, inf where
+    not a source). Each sweep relaxes every straight line of every step direction in both
+    senses at once: along a line with edge costs ``c_i`` and prefix sums ``C``,
+    ``d_i = C_i + min_{j<=i}(d_j - C_j)`` is one ``minimum.accumulate``. Sweeps repeat until
+    nothing changes (a path that turns k times settles in about k sweeps). Blocked edges
+    carry ``_BIG`` rather than inf so prefix sums stay finite; anything >= ``_BIG / 2``
+    crossed a blocked edge and is reset to inf.
+    """
+    h, w = cost.shape
+    cost = cost.astype(np.float64)  # prefix sums reach ~1e12: float32 would lose the costs
+    d = seed.ravel().astype(np.float64)
+    lines = []
+    top = 0.0
+    for (a, b), crossed in _STEPS:
+        edge = 0.5 * (cost + _shift(cost, a, b, np.inf)) * math.hypot(a, b)
+        for dr, dc in crossed:
+            edge = np.where(np.isinf(_shift(cost, -dr, -dc, np.inf)), np.inf, edge)
+        order = _line_order(h, w, a, b)
+        # All lines of one direction back to back: the first cell of each line has no
+        # predecessor (edge = _BIG), so one 1-D scan relaxes every line at once.
+        # Edges between two obstacle cells cost 0: entering and leaving an obstacle run
+        # already costs _BIG each, and fewer _BIG terms keep the prefix sums small.
+        both = np.isinf(cost) & np.isinf(_shift(cost, a, b, 0.0))
+        edge = np.where(both, 0.0, np.where(np.isinf(edge), _BIG, edge))
+        csum = np.cumsum(edge.ravel()[order])
+        lines.append((order, csum))
+        top = max(top, float(csum[-1]))
+    # Prefix sums make last-bit noise of their magnitude: stop once no cell improves by
+    # more than that (or tol).
+    tol = max(tol, 8.0 * float(np.finfo(np.float64).eps) * top)
+    g, f, before = np.empty_like(d), np.empty_like(d), np.empty_like(d)
+    for _ in range(max_sweeps):
+        before[:] = d
+        for order, csum in lines:  # preallocated buffers: this loop is the whole cost
+            np.take(d, order, out=g)
+            np.subtract(g, csum, out=f)
+            np.minimum.accumulate(f, out=f)
+            f += csum
+            np.minimum(g, f, out=g)
+            np.add(g, csum, out=f)
+            rev = f[::-1]  # backward: d_i = min_{j>=i}(d_j + C_j) - C_i
+            np.minimum.accumulate(rev, out=rev)
+            f -= csum
+            np.minimum(g, f, out=g)
+            d[order] = g
+        # Converged when no cell improved by more than tol or rtol of its value.
+        np.subtract(before, d, out=f)
+        with np.errstate(invalid="ignore"):
+            if not (f > np.maximum(tol, rtol * d)).any():
+                break
+    out = d.reshape(h, w)
+    out[out >= _BIG / 2] = np.inf
+    return out
+
+
+# ------------------------------------------------------------------------- geodesic field
+
+
+class GeodesicField(Field):
+    """Minimum travel cost to the goal inside the drivable region (no local minima).
+
+    Solved on a grid of ``downscale`` px cells: a cell is free only if all its pixels are
+    (so coarse paths never cross an obstacle), its cost per px of travel is
+    ``1 + k * max(0, 1/c - 1/cutoff)`` with ``c`` the full-resolution clearance (px) at the
+    cell. If the coarse grid cuts off part of the goal's region with room in it (clearance
+    >= 1.5 cells) because a passage is narrower than about two cells, it is solved again at
+    half the cell size, down to 1 px (slower: see benchmarks/bench_field.py).
+    Values are in px-equivalent travel cost; cells the goal cannot reach are filled
+    with their nearest reachable value plus a steep penalty so the gradient leads back to
+    the reachable region, while pixels of other free components than the goal's are
+    unreachable (value inf, direction None).
+
+    Direction: within ``2.5 * downscale`` px of the goal, with a free straight line, the unit
+    vector to the goal (exact sub-pixel goal); elsewhere ``-grad`` of the bilinearly sampled
+    value, turned aside (by the smallest of +-15..90 degrees) if the point ``lookahead_px``
+    ahead is an obstacle while the robot's pixel is free.
+    """
+
+    def __init__(self, mask: np.ndarray, goal: tuple[float, float],
+                 settings: GeodesicSettings | None = None) -> None:
+        free, u, v = _check_inputs(mask, goal)
+        super().__init__(free, (u, v))
+        self.settings = settings or GeodesicSettings()
+        _, labels = cv2.connectedComponents(free, connectivity=8)
+        self._labels = labels
+        self._goal_label = int(labels[round(v), round(u)])
+        component = (labels == self._goal_label).astype(np.uint8)
+        s = self.settings.downscale
+        while True:
+            solved = self._solve(component, s)
+            if solved is not None or s == 1:
+                break
+            s //= 2
+        if solved is None:  # cannot happen at s = 1 (the goal pixel is free): defensive
+            raise FieldError("geodesic field could not be solved")
+        self.scale: int = s  # px per solver cell actually used
+        self.grid: np.ndarray = solved  # solver-cell values, filled (see class docstring)
+        gy, gx = np.gradient(solved)
+        self._gx, self._gy = gx / s, gy / s  # value per px
+        self._values: np.ndarray | None = None
+
+    def _solve(self, component: np.ndarray, s: int) -> np.ndarray | None:
+        """Filled solver-grid values at ``s`` px per cell, or None if that grid loses part
+        of the goal's component or has no free cell next to the goal."""
+        h, w = component.shape
+        hc, wc = -(-h // s), -(-w // s)
+        if s == 1:
+            cfree = touched = component.astype(bool)  # touched: unused at s = 1
+            clear = self.clearance_px
+        else:
+            # Area average of the component: 255 = every pixel of the cell is free.
+            area = cv2.resize(component * 255, (wc, hc), interpolation=cv2.INTER_AREA)
+            cfree = area == 255
+            # Cells holding a pixel with >= 1.5 s px clearance (a strip that wide always
+            # contains whole free cells): those must stay reachable, or the grid closed a
+            # passage leading to room the robot can use.
+            roomy = ((self.clearance_px >= 1.5 * s) & (component > 0)).astype(np.uint8) * 255
+            touched = cv2.resize(roomy, (wc, hc), interpolation=cv2.INTER_AREA) > 0
+            clear = cv2.resize(self.clearance_px, (wc, hc), interpolation=cv2.INTER_AREA)
+        k, cut = self.settings.clearance_weight_px, self.settings.clearance_cutoff_px
+        with np.errstate(divide="ignore"):
+            extra = k * np.maximum(0.0, 1.0 / np.maximum(clear, 0.5) - 1.0 / cut)
+        cost = np.where(cfree, 1.0 + extra, np.inf)
+        # Seed free cells within 2.5 cells of the exact goal, in straight line of sight of
+        # it at full resolution, with their straight-line cost (px): the field is centred on
+        # the sub-pixel goal, and a goal a few px from a wall still finds free cells.
+        gx, gy = (self.goal[0] + 0.5) / s - 0.5, (self.goal[1] + 0.5) / s - 0.5
+        seed = np.full((hc, wc), np.inf)
+        r0, c0 = round(gy), round(gx)
+        rr, cc = np.mgrid[max(r0 - 3, 0):min(r0 + 4, hc), max(c0 - 3, 0):min(c0 + 4, wc)]
+        rr, cc = rr.ravel(), cc.ravel()
+        dist = np.hypot(cc - gx, rr - gy)
+        pick = cfree[rr, cc] & (dist <= _SEED_CELLS)
+        rr, cc, dist = rr[pick], cc[pick], dist[pick]
+        centres = np.stack([(cc + 0.5) * s - 0.5, (rr + 0.5) * s - 0.5], axis=1)
+        sight = self._segment_free(centres.astype(np.float64), np.array(self.goal))
+        seed[rr[sight], cc[sight]] = cost[rr[sight], cc[sight]] * dist[sight] * s
+        if not np.isfinite(seed).any():
+            return None
+        dist = _geodesic(cost * s, seed, rtol=_RTOL)
+        reach = np.isfinite(dist)
+        if s > 1:
+            # Every such cell must be reachable or next to a reachable cell; slivers thinner
+            # than a cell may be lost (their pixels descend to the nearest reachable cell).
+            near = cv2.dilate(reach.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            if (touched & ~near).sum() > 0:
+                return None
+        unreached = (~reach).astype(np.uint8)
+        if unreached.any():
+            gap, lab = cv2.distanceTransformWithLabels(
+                unreached, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+            src = np.flatnonzero(reach.ravel())  # label k -> k-th reachable cell (raster)
+            finite = dist[reach]
+            penalty = 4.0 * s * float(cost[reach].max())  # per cell away from the region
+            fill = finite[np.clip(lab.ravel() - 1, 0, len(src) - 1)].reshape(hc, wc)
+            dist = np.where(reach, dist, fill + penalty * gap)
+        return dist
+
+    @property
+    def values(self) -> np.ndarray:
+        if self._values is None:
+            h, w = self.shape
+            up = cv2.resize(self.grid.astype(np.float32), (w, h),
+                            interpolation=cv2.INTER_LINEAR)
+            self._values = np.where(self._unreachable_pixels(), np.inf, up)
+        return self._values
+
+    def _unreachable_pixels(self) -> np.ndarray:
+        return (self._labels != 0) & (self._labels != self._goal_label)
+
+    def _cell(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = self.scale
+        return (p[:, 0] + 0.5) / s - 0.5, (p[:, 1] + 0.5) / s - 0.5
+
+    def _unreachable(self, p: np.ndarray) -> np.ndarray:
+        inside, row, col = _pixel_index(self._free, p)
+        lab = self._labels[row, col]
+        return ~inside | ((lab != 0) & (lab != self._goal_label))
+
+    def values_at(self, points: np.ndarray) -> np.ndarray:
+        p = _as_points(points)
+        x, y = self._cell(p)
+        return np.where(self._unreachable(p), np.inf, _bilinear(self.grid, x, y))
+
+    def directions(self, points: np.ndarray) -> np.ndarray:
+        p = _as_points(points)
+        x, y = self._cell(p)
+        gx, gy = _bilinear(self._gx, x, y), _bilinear(self._gy, x, y)
+        n = np.hypot(gx, gy)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = np.stack([-gx / n, -gy / n], axis=1)
+        flat = ~(n > 1e-9)
+        if flat.any():  # on a ridge or plateau: step to the lowest of 16 neighbours
+            out[flat] = self._lowest_neighbour(p[flat])
+
+        to_goal = np.array(self.goal) - p
+        r = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        near = (r < _SEED_CELLS * self.scale) & (r >= _GOAL_EPS_PX)
+        if near.any():
+            ok = self._segment_free(p[near], np.array(self.goal))
+            idx = np.flatnonzero(near)[ok]
+            out[idx] = to_goal[idx] / r[idx, None]
+
+        out = self._avoid(p, out)
+        out[self._unreachable(p) | (r < _GOAL_EPS_PX)] = np.nan
+        return out
+
+    def _lowest_neighbour(self, p: np.ndarray) -> np.ndarray:
+        ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+        dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        step = float(self.scale)
+        cand = p[:, None, :] + step * dirs[None, :, :]
+        x, y = self._cell(cand.reshape(-1, 2))
+        vals = _bilinear(self.grid, x, y).reshape(len(p), 16)
+        return dirs[np.argmin(vals, axis=1)]
+
+    def _segment_free(self, p: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        t = np.linspace(0.0, 1.0, 9)[None, :, None]
+        pts = p[:, None, :] + t * (goal[None, None, :] - p[:, None, :])
+        return _is_free(self._free, pts.reshape(-1, 2)).reshape(len(p), -1).all(axis=1)
+
+    def _avoid(self, p: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Turn directions whose look-ahead point is an obstacle by the smallest angle that
+        clears it (robots at free pixels only; from an obstacle pixel any way out is fine)."""
+        la = self.settings.lookahead_px
+        valid = np.isfinite(out).all(axis=1)
+        blocked = valid & _is_free(self._free, p) & ~_is_free(self._free, p + la * out)
+        if not blocked.any():
+            return out
+        idx = np.flatnonzero(blocked)
+        best = out[idx].copy()
+        done = np.zeros(len(idx), bool)
+        for deg in (15, -15, 30, -30, 45, -45, 60, -60, 75, -75, 90, -90):
+            c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+            rot = np.stack([c * out[idx, 0] - s * out[idx, 1],
+                            s * out[idx, 0] + c * out[idx, 1]], axis=1)
+            ok = ~done & _is_free(self._free, p[idx] + la * rot)
+            best[ok] = rot[ok]
+            done |= ok
+        out[idx] = best
+        return out
+
+
+def make_field(kind: str, mask: np.ndarray, goal: tuple[float, float],
+               settings: PotentialSettings | GeodesicSettings | None = None) -> Field:
+    """Build a field by name: ``"potential"`` (the paper's) or ``"geodesic"``."""
+    if kind == "potential":
+        if settings is not None and not isinstance(settings, PotentialSettings):
+            raise TypeError("potential field needs PotentialSettings")
+        return PotentialField(mask, goal, settings)
+    if kind == "geodesic":
+        if settings is not None and not isinstance(settings, GeodesicSettings):
+            raise TypeError("geodesic field needs GeodesicSettings")
+        return GeodesicField(mask, goal, settings)
+    raise ValueError(f"unknown field kind {kind!r}; known: potential, geodesic")

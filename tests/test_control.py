@@ -1,0 +1,232 @@
+"""The PD heading law, its guards, and closed loops of a simulated unicycle in an image."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pytest
+
+from relay.config import ConfigError, load
+from relay.control import ControllerSettings, HeadingController, wrap_angle
+from relay.field import Field, GeodesicField, PotentialField
+
+H, W = 480, 640
+MS = 1_000_000  # ns per ms
+
+
+def room(margin: int = 10) -> np.ndarray:
+    m = np.zeros((H, W), np.uint8)
+    m[margin:H - margin, margin:W - margin] = 255
+    return m
+
+
+def furnished_room() -> np.ndarray:
+    m = room()
+    cv2.rectangle(m, (150, 120), (260, 200), 0, -1)  # a table
+    cv2.rectangle(m, (380, 300), (470, 470), 0, -1)  # a cabinet against the wall
+    cv2.circle(m, (480, 140), 35, 0, -1)  # a round table
+    cv2.rectangle(m, (60, 330), (120, 390), 0, -1)  # a chair
+    return m
+
+
+P = ControllerSettings(kp=2.0, kd=0.0)  # proportional only
+
+
+def open_field() -> PotentialField:
+    """Exactly radial where walls are beyond the repulsion cutoff: known desired headings."""
+    return PotentialField(room(), (500.0, 240.0))
+
+
+# ----------------------------------------------------------------------------- PD law
+
+
+def test_wrap_angle_range() -> None:
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(1.5 * math.pi) == pytest.approx(-0.5 * math.pi)
+    assert wrap_angle(-0.25) == pytest.approx(-0.25)
+    assert wrap_angle(7 * math.pi + 0.1) == pytest.approx(-math.pi + 0.1)
+
+
+def test_proportional_term_and_sign() -> None:
+    f = open_field()
+    c = HeadingController(P)
+    # desired heading 0 (goal straight right); the robot points 0.3 rad clockwise in the
+    # image (v down), so it must turn counter-clockwise seen from above: w > 0.
+    cmd = c.step((100.0, 240.0), 0.3, 0, f)
+    assert cmd.heading_error == pytest.approx(-0.3, abs=1e-3)
+    assert cmd.w == pytest.approx(-1 * 2.0 * -0.3, abs=2e-3)
+    flipped = HeadingController(ControllerSettings(kp=2.0, kd=0.0, image_yaw_sign=1))
+    assert flipped.step((100.0, 240.0), 0.3, 0, f).w == pytest.approx(-0.6, abs=2e-3)
+
+
+def test_derivative_uses_stamps_and_first_step_has_none() -> None:
+    f = open_field()
+    s = ControllerSettings(kp=2.0, kd=0.5, max_angular_speed=10.0)
+    c = HeadingController(s)
+    first = c.step((100.0, 240.0), 0.3, 1_000 * MS, f)
+    assert first.w == pytest.approx(0.6, abs=2e-3)  # no D on the first step
+    # error -0.3 -> -0.2 over 100 ms of stamps: rate +1 rad/s
+    second = c.step((100.0, 240.0), 0.2, 1_100 * MS, f)
+    assert second.w == pytest.approx(-(2.0 * -0.2 + 0.5 * 1.0), abs=5e-3)
+    # same change over 50 ms: twice the rate
+    third = c.step((100.0, 240.0), 0.1, 1_150 * MS, f)
+    assert third.w == pytest.approx(-(2.0 * -0.1 + 0.5 * 2.0), abs=1e-2)
+
+
+def test_equal_stale_and_gapped_stamps() -> None:
+    f = open_field()
+    s = ControllerSettings(kp=2.0, kd=0.5, max_angular_speed=10.0, max_dt_s=0.5)
+    c = HeadingController(s)
+    c.step((100.0, 240.0), 0.3, 1_000 * MS, f)
+    same = c.step((100.0, 240.0), 0.1, 1_000 * MS, f)  # duplicate stamp: P only
+    assert same.w == pytest.approx(0.2, abs=2e-3)
+    stale = c.step((100.0, 240.0), -0.5, 900 * MS, f)  # older than the last: ignored
+    assert stale.status == "stale"
+    assert stale.w == same.w and stale.v == same.v
+    gap = c.step((100.0, 240.0), 0.3, 2_000 * MS, f)  # 1 s gap > max_dt_s: no D
+    assert gap.w == pytest.approx(0.6, abs=2e-3)
+
+
+def test_wrap_around_at_pi() -> None:
+    f = PotentialField(room(), (100.0, 240.0))  # goal to the left: desired heading pi
+    c = HeadingController(ControllerSettings(kp=2.0, kd=0.5, max_angular_speed=10.0))
+    a = c.step((500.0, 240.0), -math.pi + 0.05, 0, f)
+    assert a.heading_error == pytest.approx(-0.05, abs=2e-3)
+    b = c.step((500.0, 240.0), math.pi - 0.05, 100 * MS, f)  # crossed +-pi: tiny change
+    assert b.heading_error == pytest.approx(0.05, abs=2e-3)
+    assert b.w == pytest.approx(-(2.0 * 0.05 + 0.5 * 1.0), abs=2e-2)
+
+
+def test_stop_within_goal_radius_and_unreachable() -> None:
+    f = open_field()
+    c = HeadingController(ControllerSettings(goal_radius_px=5.0))
+    cmd = c.step((497.0, 243.0), 1.0, 0, f)
+    assert cmd.reached and cmd.v == 0.0 and cmd.w == 0.0
+    assert not c.step((490.0, 240.0), 1.0, MS, f).reached
+    m = room()
+    m[:, 318:322] = 0
+    split = GeodesicField(m, (500.0, 240.0))
+    out = HeadingController().step((100.0, 240.0), 0.0, 0, split)
+    assert out.status == "unreachable" and out.v == 0.0 and out.w == 0.0
+
+
+def test_guards_slow_down() -> None:
+    f = open_field()
+    s = ControllerSettings(linear_speed=0.2, turn_in_place_rad=1.0, slowdown_radius_px=60.0,
+                           clearance_slowdown_px=20.0, min_speed_fraction=0.1)
+    c = HeadingController(s)
+    assert c.step((200.0, 240.0), 0.0, 0, f).v == pytest.approx(0.2)
+    c.reset()
+    turning = c.step((200.0, 240.0), 1.2, 0, f)  # error beyond the threshold
+    assert turning.v == 0.0 and turning.status == "turning" and turning.w > 0
+    c.reset()
+    near = c.step((470.0, 240.0), 0.0, 0, f)  # 30 px from the goal: half speed
+    assert near.v == pytest.approx(0.1, rel=0.02)
+    c.reset()
+    du, dv = f.direction(200.0, 15.0) or (1.0, 0.0)
+    by_wall = c.step((200.0, 15.0), math.atan2(dv, du), 0, f)  # facing the desired way
+    assert f.clearance(200.0, 15.0) == pytest.approx(6.0)
+    assert by_wall.v == pytest.approx(0.2 * 6.0 / 20.0, rel=1e-3)
+    plain = HeadingController(ControllerSettings(guard=False))
+    assert plain.step((470.0, 240.0), 1.2, 0, f).v == pytest.approx(0.2)
+
+
+def test_settings_validated_on_load() -> None:
+    for bad in ({"kp": -1.0}, {"image_yaw_sign": 0}, {"goal_radius_px": 0.0},
+                {"slowdown_radius_px": 2.0}, {"turn_in_place_rad": 4.0},
+                {"min_speed_fraction": 0.0}, {"kp": 0.0, "kd": 0.0}):
+        with pytest.raises(ConfigError):
+            load(ControllerSettings, **bad)
+    assert load(ControllerSettings, kp=3).kp == 3.0
+
+
+# ---------------------------------------------------------------------- closed loops
+
+
+@dataclass
+class Run:
+    path: np.ndarray  # (N, 2) image positions (px) of the robot centre, one per frame
+    reached: bool
+    steps: int
+
+
+def simulate(field: Field, settings: ControllerSettings, start: tuple[float, float],
+             image_heading: float, steps: int = 1200, dt: float = 0.1,
+             px_per_m: float = 100.0) -> Run:
+    """A unicycle on the floor seen by a camera looking straight down: image = floor
+    scaled by ``px_per_m`` with v pointing down (u = s*x, v = H - s*y), so image heading
+    = -yaw. Perfect detections every ``dt`` s, stamped with simulated time."""
+    ctl = HeadingController(settings)
+    x, y, yaw = start[0] / px_per_m, (H - start[1]) / px_per_m, -image_heading
+    path = []
+    for k in range(steps):
+        u, v = x * px_per_m, H - y * px_per_m
+        path.append((u, v))
+        cmd = ctl.step((u, v), wrap_angle(-yaw), round(k * dt * 1e9), field)
+        if cmd.reached:
+            return Run(np.array(path), True, k)
+        x += cmd.v * math.cos(yaw) * dt
+        y += cmd.v * math.sin(yaw) * dt
+        yaw += cmd.w * dt
+    return Run(np.array(path), False, steps)
+
+
+def goal_distances(run: Run, goal: tuple[float, float]) -> np.ndarray:
+    return np.hypot(run.path[:, 0] - goal[0], run.path[:, 1] - goal[1])
+
+
+# The paper's orbit: the goal lies far from every obstacle, so the field is radial; the
+# robot arrives 20 px beside it heading across (as after an overshoot); at constant speed
+# its turning circle (0.3 m/s / 1.5 rad/s = 20 px) is too wide to ever close in.
+GOAL = (320.0, 240.0)
+ORBIT_START = (320.0, 220.0)
+ORBIT = dict(linear_speed=0.3, max_angular_speed=1.5, goal_radius_px=4.0)
+
+
+def test_paper_field_without_guard_orbits_the_goal() -> None:
+    f = PotentialField(room(), GOAL)
+    run = simulate(f, ControllerSettings(guard=False, **ORBIT), ORBIT_START, 0.0)
+    d = goal_distances(run, GOAL)
+    assert not run.reached
+    assert d.min() > 5.0
+    tail = d[200:]
+    assert tail.min() > 10.0 and tail.max() < 40.0  # stays in an annulus
+    ang = np.unwrap(np.arctan2(run.path[:, 1] - GOAL[1], run.path[:, 0] - GOAL[0]))
+    assert abs(ang[-1] - ang[0]) > 10 * 2 * math.pi  # more than ten laps
+
+
+@pytest.mark.parametrize("kind", ["potential", "geodesic"])
+def test_guard_ends_the_orbit(kind: str) -> None:
+    f = PotentialField(room(), GOAL) if kind == "potential" else GeodesicField(room(), GOAL)
+    run = simulate(f, ControllerSettings(guard=True, **ORBIT), ORBIT_START, 0.0)
+    assert run.reached
+    assert goal_distances(run, GOAL)[-1] <= 5.0
+    assert run.steps < 300
+
+
+def test_wrong_yaw_sign_turns_away() -> None:
+    f = GeodesicField(room(), GOAL)
+    run = simulate(f, ControllerSettings(image_yaw_sign=1), (100.0, 100.0), 2.0, steps=400)
+    assert not run.reached
+
+
+def test_geodesic_and_guard_reach_20_random_goals_without_touching_obstacles() -> None:
+    mask = furnished_room()
+    clearance = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+    rng = np.random.default_rng(7)
+    candidates = np.argwhere(clearance >= 12.0)  # (row, col) with room for the robot
+    for trial in range(20):
+        (gr, gc), (sr, sc) = candidates[rng.choice(len(candidates), 2, replace=False)]
+        goal, start = (float(gc), float(gr)), (float(sc), float(sr))
+        f = GeodesicField(mask, goal)
+        run = simulate(f, ControllerSettings(), start, float(rng.uniform(-math.pi, math.pi)),
+                       steps=2000)
+        assert run.reached, f"trial {trial}: {start} -> {goal} not reached"
+        assert goal_distances(run, goal)[-1] <= 5.0
+        cols = np.rint(run.path[:, 0]).astype(int)
+        rows = np.rint(run.path[:, 1]).astype(int)
+        assert (mask[rows, cols] == 255).all(), f"trial {trial} touched an obstacle"
