@@ -64,12 +64,14 @@ class Receiver:
     def __init__(self, b: ZenohBus, key: str, expected: int) -> None:
         self.arrivals: dict[int, int] = {}
         self.expected = expected
+        self.last_arrival = 0.0
         self.done = threading.Event()
-        b.subscribe(key, self.on_sample)
+        self.handle = b.subscribe(key, self.on_sample, direct=False)
 
     def on_sample(self, key: str, payload: bytes) -> None:
         frame = m.decode(payload, m.Frame)
         self.arrivals[frame.seq] = time.time_ns() - frame.stamp_ns
+        self.last_arrival = time.perf_counter()
         if frame.seq == self.expected - 1:
             self.done.set()
 
@@ -88,7 +90,8 @@ def run_path(pub: ZenohBus, sub: ZenohBus, send_key: str, recv_key: str, payload
         frame = m.Frame("src", seq, time.time_ns(), 640, 480, payload)
         pub.publish(send_key, m.encode(frame), latest_only=True)
     rx.done.wait(10)
-    elapsed = time.perf_counter() - start
+    rx.handle.undeclare()
+    elapsed = max(rx.last_arrival - start, 1e-9)  # to the last arrival, not the wait
     lat_ms = np.array(list(rx.arrivals.values()), dtype=float) / 1e6
     return {
         "delivered": len(rx.arrivals), "sent": count,
@@ -123,6 +126,7 @@ def main() -> int:
         hop = subprocess.Popen([sys.executable, __file__, "--hop", endpoint], env=env)
         pub, sub = bus(endpoint), bus(endpoint)
         payload = os.urandom(args.size)
+        run_path(pub, sub, SRC, DST, payload, 100, args.rate)  # warm-up: routes, caches
         results = {}
         for mode, rate, count in (("latency", args.rate, args.count),
                                   ("throughput", None, args.burst)):

@@ -15,13 +15,19 @@ Clocks:
 * ``realtime``: simulated time follows the wall clock; frames come at each camera's rate.
 * ``fast``: simulated time runs as fast as the pipeline keeps up, in lockstep. After the
   frames of one tick are published the simulator waits (at most ``step_timeout_s`` of wall
-  time, counted when exceeded) until (a) every published frame that has a subscriber has
-  its :class:`Detection` (same camera and seq), and (b) while the robot's :class:`Status`
-  says it is being driven, a :class:`CmdVel` from the camera in control stamped at or after
-  the tick has arrived whenever that camera was in the tick. Then physics advances to the
-  next tick. Commands take effect ``command_latency_s`` of simulated time after they
-  arrive, so with one seed two runs produce the same trajectory. Frames are published
-  reliably in this mode (lockstep already keeps at most one tick in flight).
+  time, counted when exceeded) until (a) every published frame of a camera whose
+  detector answers has its :class:`Detection` (same camera and seq), and (b) while the
+  robot's :class:`Status` says it is being driven, a :class:`CmdVel` from the camera in
+  control stamped at or after the tick has arrived whenever that camera was in the tick.
+  Then physics advances to the next tick. Commands take effect ``command_latency_s`` of
+  simulated time after they arrive, so with one seed two runs produce the same trajectory.
+  Frames are published reliably in this mode (lockstep keeps at most one tick in flight).
+
+  "A camera whose detector answers": one with a frame subscriber at start-up (the
+  simulator waits up to ``step_timeout_s`` for them), or one whose detections have been
+  seen since. A camera whose detections stop coming costs one timeout and is then no
+  longer awaited until they resume; a subscriber that never answers (a viewer, a
+  recorder) costs at most one timeout.
 
   Engagement counts from the tick after the status arrives, so whoever drives announces
   ``driving`` at least one frame before its first command (the planner does, with the
@@ -37,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edge.drivers.base import GovernorConfig, SafetyGovernor
+from edge.robot import RobotEdgeCore
 from edge.sim.render import encode_jpeg
 from edge.sim.scenario import SCENARIO_DIR, load_scenario, shipped_scenarios
 from edge.sim.world import World
@@ -111,21 +118,22 @@ class SimNode:
             x, y, theta_deg = settings.start
             self.world.place_robot(x, y, math.radians(theta_deg))
         spec = self.world.scenario.robot
-        self.governor = SafetyGovernor(GovernorConfig(
+        # The simulated robot's edge: the same ordering, limits and watchdog as a real one.
+        self.robot_edge = RobotEdgeCore(SafetyGovernor(GovernorConfig(
             max_linear=spec.max_linear, max_angular=spec.max_angular,
-            timeout_s=settings.watchdog_s))
+            timeout_s=settings.watchdog_s)), _WorldBase(self.world))
         self.wall_clock = wall_clock
         self.seq = dict.fromkeys(self.cams, 0)
         self.period_ns = {c: round(1e9 / self.world.camera(c).fps) for c in self.cams}
         self.next_frame_ns = dict.fromkeys(self.cams, self.world.time_ns)
         self.pending_cmds: list[tuple[int, CmdVel]] = []  # (apply at sim ns, command)
-        self.last_cmd_seq: dict[str, int] = {}
         self.next_control_ns = self.world.time_ns
         self.reported_collisions = 0
         self.engaged = False
         self.control_cam = ""
         # fast clock barrier
         self.awaiting: set[tuple[str, int]] = set()
+        self.detected_cams: set[str] = set()  # cameras whose detector has answered
         self.await_cmd_from: int | None = None  # tick stamp a command must reach
         self.barrier_since = 0.0
         self.lockstep_timeouts = 0
@@ -155,7 +163,9 @@ class SimNode:
         deadline = self.wall_clock() + self.settings.step_timeout_s
         for cam in self.cams:
             remaining = max(0.0, deadline - self.wall_clock())
-            if not self.ctx.wait_for_subscribers(self.ctx.keys.frame(cam), remaining):
+            if self.ctx.wait_for_subscribers(self.ctx.keys.frame(cam), remaining):
+                self.detected_cams.add(cam)  # presumed to answer until a timeout says not
+            else:
                 self.ctx.log.info("no subscriber for camera %s yet; not waiting for it", cam)
 
     def on_stop(self) -> None:
@@ -167,15 +177,13 @@ class SimNode:
     def on_cmd_vel(self, key: str, cmd: CmdVel) -> None:
         if cmd.robot != self.settings.robot:
             raise ValueError(f"command for robot {cmd.robot!r} on {key}")
-        sender = cmd.cam or "?"
-        if cmd.seq <= self.last_cmd_seq.get(sender, -1):
-            return  # a stale or repeated command from the same controller
-        self.last_cmd_seq[sender] = cmd.seq
         apply_at = self.world.time_ns + round(self.settings.command_latency_s * 1e9)
-        self.pending_cmds.append((apply_at, cmd))
-        self.control_cam = cmd.cam
-        if self.await_cmd_from is not None and cmd.stamp_ns >= self.await_cmd_from:
+        self.pending_cmds.append((apply_at, cmd))  # ordering is checked when it acts
+        from_control = not self.control_cam or cmd.cam == self.control_cam
+        if (self.await_cmd_from is not None and from_control
+                and cmd.stamp_ns >= self.await_cmd_from):
             self.await_cmd_from = None
+        self.control_cam = cmd.cam or self.control_cam
 
     def on_status(self, key: str, status: Status) -> None:
         # Engagement counts from the next tick on (see the module docstring).
@@ -187,10 +195,12 @@ class SimNode:
 
     def on_detection(self, key: str, det: Detection) -> None:
         self.awaiting.discard((det.cam, det.seq))
+        self.detected_cams.add(det.cam)
 
     # --- clocks --------------------------------------------------------------------------
     def pump_realtime(self):
         now = self.wall_clock()
+        self.first_pump_wall = self.first_pump_wall or now
         if self.wall_start is None:
             self.wall_start = now - self.world.time_ns / 1e9
         target_ns = round((now - self.wall_start) * 1e9)
@@ -208,6 +218,8 @@ class SimNode:
                     self.lockstep_timeouts, self.world.time_ns / 1e9,
                     sorted(self.awaiting) or "", " and a command" if self.await_cmd_from
                     is not None else "")
+            # A detector that stopped answering is awaited again once it answers again.
+            self.detected_cams -= {cam for cam, _seq in self.awaiting}
             self.awaiting.clear()
             self.await_cmd_from = None
         target_ns = min(self.next_frame_ns.values())
@@ -244,9 +256,8 @@ class SimNode:
         due = [c for t, c in self.pending_cmds if t <= now_ns]
         self.pending_cmds = [(t, c) for t, c in self.pending_cmds if t > now_ns]
         for cmd in due:
-            self.governor.command(cmd.v, cmd.w, now_ns / 1e9)
-        v, w, _stopped = self.governor.output(now_ns / 1e9)
-        self.world.set_command(v, w)
+            self.robot_edge.on_command(cmd, now_ns / 1e9)
+        self.robot_edge.tick(now_ns / 1e9)
         while self.next_control_ns <= now_ns:
             self.next_control_ns += CONTROL_PERIOD_NS
 
@@ -271,7 +282,8 @@ class SimNode:
             frame = Frame(cam=cam, seq=self.seq[cam], stamp_ns=stamp, width=model.width,
                           height=model.height, jpeg=jpeg)
             key = keys.frame(cam)
-            if self.settings.clock == "fast" and self.ctx.has_subscribers(key):
+            if (self.settings.clock == "fast" and cam in self.detected_cams
+                    and self.ctx.has_subscribers(key)):
                 self.awaiting.add((cam, frame.seq))
             out.append((key, frame))
             tick_cams.add(cam)
@@ -306,6 +318,22 @@ class SimNode:
                     robot=self.settings.robot, stamp_ns=c.time_ns,
                     pose=tuple(map(float, c.pose)), obstacle=c.obstacle)))
         return out
+
+
+class _WorldBase:
+    """The simulated base as a :class:`~edge.drivers.base.BaseDriver`."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def send(self, v: float, w: float) -> None:
+        self.world.set_command(v, w)
+
+    def stop(self) -> None:
+        self.world.set_command(0.0, 0.0)
+
+    def close(self) -> None:
+        self.stop()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,6 +13,7 @@ import numpy as np
 
 from relay import runtime
 from relay.config import setting
+from relay.keys import check_name
 from relay.messages import Detection, Frame
 
 
@@ -23,6 +24,8 @@ class BlobDetectorSettings:
     min_area: int = setting(20, "smallest blob that counts as seen (px^2)")
 
     def __post_init__(self) -> None:
+        if self.cam != "*":
+            check_name(self.cam, "camera id")
         if not 0 <= self.threshold <= 255:
             raise ValueError(f"threshold must be in 0..255, got {self.threshold}")
 
@@ -37,7 +40,9 @@ def find_blob(grey: np.ndarray, threshold: int, min_area: int):
     x, y, w, h, area = stats[best]
     if area < min_area:
         return None
-    return (float(x), float(y), float(x + w), float(y + h)), tuple(map(float, centroids[best]))
+    # Pixel centres are at integer coordinates, so the box spans half a pixel further out.
+    bbox = (x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5)
+    return tuple(map(float, bbox)), tuple(map(float, centroids[best]))
 
 
 class BlobDetector:

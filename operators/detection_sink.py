@@ -18,6 +18,7 @@ import numpy as np
 
 from relay import runtime
 from relay.config import setting
+from relay.keys import check_name
 from relay.messages import Detection
 
 
@@ -30,6 +31,7 @@ class DetectionSinkSettings:
     report: str = setting("", "also write the JSON summary to this file")
 
     def __post_init__(self) -> None:
+        check_name(self.cam, "camera id")
         if not 0 <= self.min_fraction <= 1:
             raise ValueError(f"min_fraction must be in [0, 1], got {self.min_fraction}")
         if self.timeout_s <= 0:
@@ -84,10 +86,14 @@ class DetectionSink:
         body["ok"] = ok
         text = json.dumps(body)
         print(text, file=sys.stdout, flush=True)
-        if self.settings.report:
-            with open(self.settings.report, "w") as fh:
-                fh.write(text + "\n")
         self.ctx.stop(0 if ok else 1)
+        if self.settings.report:
+            try:
+                with open(self.settings.report, "w") as fh:
+                    fh.write(text + "\n")
+            except OSError as exc:
+                self.ctx.log.error("cannot write the report %s: %s", self.settings.report, exc)
+                self.ctx.stop_code = 1
 
 
 def main(argv: list[str] | None = None) -> int:

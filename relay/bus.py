@@ -46,7 +46,8 @@ class Handle(Protocol):
 class Bus(Protocol):
     """What a process needs from the network."""
 
-    def publish(self, key: str, payload: bytes, *, latest_only: bool) -> None: ...
+    def publish(self, key: str, payload: bytes, *, latest_only: bool,
+                bulk: bool = False) -> None: ...
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle: ...
 
@@ -149,7 +150,7 @@ class ZenohBus:
 
         self._z = zenoh
         self.session = session
-        self._publishers: dict[tuple[str, bool], Any] = {}
+        self._publishers: dict[tuple[str, bool, bool], Any] = {}
 
     @classmethod
     def open(cls, options: ZenohOptions, role: str) -> ZenohBus:
@@ -163,35 +164,44 @@ class ZenohBus:
             raise BusError(f"cannot join the Zenoh network: {text}") from None
         return cls(session)
 
-    def _publisher(self, key: str, latest_only: bool) -> Any:
-        pub = self._publishers.get((key, latest_only))
+    def _publisher(self, key: str, latest_only: bool, bulk: bool = True) -> Any:
+        bulk = bulk or latest_only
+        pub = self._publishers.get((key, latest_only, bulk))
         if pub is None:
             z = self._z
+            # Images travel below commands: a 60 KB frame must not delay a cmd_vel.
+            priority = z.Priority.DATA if bulk else z.Priority.INTERACTIVE_HIGH
             if latest_only:
                 # Frames: drop under congestion rather than queue stale images.
                 pub = self.session.declare_publisher(
                     key, congestion_control=z.CongestionControl.DROP,
-                    reliability=z.Reliability.BEST_EFFORT, priority=z.Priority.DATA, express=True)
+                    reliability=z.Reliability.BEST_EFFORT, priority=priority, express=True)
             else:
                 pub = self.session.declare_publisher(
                     key, congestion_control=z.CongestionControl.BLOCK,
-                    reliability=z.Reliability.RELIABLE, priority=z.Priority.INTERACTIVE_HIGH,
-                    express=True)
-            self._publishers[key, latest_only] = pub
+                    reliability=z.Reliability.RELIABLE, priority=priority, express=True)
+            self._publishers[key, latest_only, bulk] = pub
         return pub
 
-    def publish(self, key: str, payload: bytes, *, latest_only: bool) -> None:
-        self._publisher(key, latest_only).put(payload)
+    def publish(self, key: str, payload: bytes, *, latest_only: bool,
+                bulk: bool = False) -> None:
+        """``latest_only``: may be dropped under congestion; ``bulk``: large, low priority."""
+        self._publisher(key, latest_only, bulk).put(payload)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:
+    def subscribe(self, key_expr: str, callback: SampleCallback, *,
+                  direct: bool = True) -> Handle:
+        """``direct``: call ``callback`` on Zenoh's receive thread.
+
+        Direct calls keep the arrival order across subscriptions (zenoh-python otherwise
+        runs each subscription's callbacks on a thread of its own, so messages on different
+        keys reach the caller in no fixed order), but the callback must be quick and must
+        not publish: the runtime's only enqueues. Pass ``direct=False`` for anything else.
+        """
+
         def on_sample(sample: Any) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        # Called directly on Zenoh's receive thread (callbacks here only enqueue), which keeps
-        # the arrival order across subscriptions; zenoh-python's default runs each
-        # subscription's callbacks on a thread of its own, so messages on different keys
-        # would reach the runtime in no fixed order.
-        handler = self._z.handlers.Callback(on_sample, indirect=False)
+        handler = self._z.handlers.Callback(on_sample, indirect=not direct)
         return self.session.declare_subscriber(key_expr, handler)
 
     def serve(self, key_expr: str, callback: QueryCallback) -> Handle:

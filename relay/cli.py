@@ -26,8 +26,9 @@ DATAFLOWS = Path(__file__).parent / "dataflows"
 
 def _network_parser() -> argparse.ArgumentParser:
     from relay import runtime
+    from relay.runtime import ArgumentParser
 
-    parent = argparse.ArgumentParser(add_help=False)
+    parent = ArgumentParser(add_help=False)
     runtime.add_network_arguments(parent)
     return parent
 
@@ -57,7 +58,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         bus.close()
     rows = []
     for key in alive:
-        parsed = keys.parse(key)
+        try:
+            parsed = keys.parse(key)
+        except ValueError:  # a token of some other software under our prefix
+            continue
         body = stats.get((parsed.role, parsed.ident), {})
         counters = body.get("keys", {})
         total = {name: sum(c.get(name, 0) for c in counters.values())
@@ -133,10 +137,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from relay import launch
 
+    listen = args.listen or f"tcp/127.0.0.1:{_free_port()}"
     print("relay demo: smoke dataflow (synthetic camera -> blob detector -> sink) through a "
-          f"router on {args.listen}")
+          f"router on {listen}")
     flow_file = DATAFLOWS / "smoke.json5"
-    text = flow_file.read_text().replace("tcp/127.0.0.1:7447", args.listen)
+    text = flow_file.read_text().replace("tcp/127.0.0.1:7447", listen)
     flow = launch.parse_dataflow(text, str(flow_file))
     launcher = launch.Launcher(flow, prefix=args.prefix, log_level=args.log_level)
     import signal
@@ -148,9 +153,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return code
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="relay", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    from relay.runtime import ArgumentParser
+
+    parser = ArgumentParser(prog="relay", description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"robot-relay {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     net = _network_parser()
@@ -178,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     graph.add_argument("--timeout", type=float, default=2.0, help="query timeout (s)")
 
     demo = sub.add_parser("demo", help="run the demo dataflow end to end")
-    demo.add_argument("--listen", default="tcp/127.0.0.1:7447", help="router endpoint")
+    demo.add_argument("--listen", help="router endpoint (default: a free loopback port)")
     demo.add_argument("--prefix", default=os.environ.get("RELAY_PREFIX", "relay"))
     demo.add_argument("--log-level", default="warning",
                       choices=("debug", "info", "warning", "error"))
@@ -213,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return handlers[args.command](args)
-    except (BusError, ConfigError) as exc:
+    except (BusError, ConfigError, ValueError) as exc:  # ValueError: bad names and keys
         print(f"relay {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -47,14 +47,16 @@ class FakeBus:
     _lock: threading.RLock = field(default_factory=threading.RLock)
     closed: bool = False
 
-    def publish(self, key: str, payload: bytes, *, latest_only: bool) -> None:
+    def publish(self, key: str, payload: bytes, *, latest_only: bool,
+                bulk: bool = False) -> None:
         with self._lock:
             self.published.append((key, payload))
             targets = [e for e in self._subs if intersects(e.key_expr, key)]
         for entry in targets:
             entry.callback(key, payload)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> _Entry:
+    def subscribe(self, key_expr: str, callback: SampleCallback, *,
+                  direct: bool = True) -> _Entry:
         return self._add(self._subs, key_expr, callback)
 
     def serve(self, key_expr: str, callback: QueryCallback) -> _Entry:
@@ -66,11 +68,16 @@ class FakeBus:
         finished = threading.Event()
         with self._lock:
             targets = [e for e in self._queryables if intersects(e.key_expr, key)]
+        def reply(k: str, p: bytes) -> None:
+            if not intersects(k, key):  # as Zenoh refuses such a reply
+                raise ValueError(f"reply on {k} does not match the query {key}")
+            replies.append((k, p))
+
         for entry in targets:
             finished.clear()
             entry.callback(QueryRequest(
                 key=key, parameters=params,
-                reply=lambda k, p: replies.append((k, p)),
+                reply=reply,
                 reply_err=lambda _text: None,
                 done=finished.set,
             ))

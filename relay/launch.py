@@ -54,6 +54,11 @@ class RestartPolicy:
     backoff_s: float = 0.5  # s before the first restart; doubles each time, at most 8 s
 
     def __post_init__(self) -> None:
+        numbers = {"max_restarts": self.max_restarts, "window_s": self.window_s,
+                   "backoff_s": self.backoff_s}
+        for name, value in numbers.items():
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"restart.{name}: expected a number, got {value!r}")
         if self.max_restarts < 0 or self.window_s <= 0 or self.backoff_s < 0:
             raise ConfigError("restart: max_restarts >= 0, window_s > 0 and backoff_s >= 0")
 
@@ -254,6 +259,9 @@ class Launcher:
             if self.router:
                 self._start(self.router)
                 if not self._wait_router_ready():
+                    if self._stop.is_set():
+                        self._say("launch", "stopped")
+                        return 0
                     return 1
             for child in self.children:
                 self._start(child)

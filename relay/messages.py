@@ -9,8 +9,9 @@ Wire form: a msgpack map ``{"v": [major, minor], "t": <tag>, "d": {field: value}
 * Messages validate themselves on construction, so a bad message cannot be built locally
   either.
 
-Units: pixel coordinates are floats in the full-resolution image (u right, v down, origin at
-the top-left corner of the top-left pixel); image-space heading is ``atan2(dv, du)`` in
+Units: pixel coordinates are floats in the full-resolution image (u right, v down, the
+centre of the top-left pixel at (0, 0) as in OpenCV, so that pixel spans -0.5..0.5 and a
+box around pixels a..b spans a - 0.5 .. b + 0.5); image-space heading is ``atan2(dv, du)`` in
 radians in (-pi, pi]; stamps are integer nanoseconds of the capture clock (simulated or
 real), never the receiver's wall clock; speeds are m/s and rad/s (counter-clockwise positive).
 """

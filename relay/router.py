@@ -7,7 +7,6 @@ process, and prints one ``listening on`` line once its endpoints are bound, whic
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from relay import runtime
@@ -26,22 +25,46 @@ class Router:
         self.ctx = ctx
 
     def on_start(self) -> None:
-        print(f"relay router: listening on {', '.join(self.listen)}", flush=True)
+        where = ", ".join(self.listen) or "the endpoints of its config file"
+        print(f"relay router: listening on {where}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="relay router", description=__doc__)
+    parser = runtime.ArgumentParser(prog="relay router", description=__doc__)
     runtime.add_network_arguments(parser)
     args = parser.parse_args(argv)
     args.mode = "router"
-    args.listen = args.listen or [DEFAULT_LISTEN]
+    if not args.listen and not args.zenoh_config:
+        args.listen = [DEFAULT_LISTEN]  # else the file's endpoints (e.g. lan-router.json5)
     runtime.setup_logging(args.log_level)
     try:
-        from relay.keys import Keys
+        from relay.keys import Keys, check_name
 
         keys = Keys(args.prefix)
-        bus = ZenohBus.open(runtime.network_options(args), "router")
+        if args.ident is not None:
+            check_name(args.ident, "process id")
+        options = runtime.network_options(args)
+        listen = tuple(args.listen) or configured_listen(options)
+        bus = ZenohBus.open(options, "router")
     except (ValueError, BusError) as exc:
         print(f"relay router: error: {exc}", file=sys.stderr)
         return 2
-    return runtime.Runner(Router(tuple(args.listen)), bus, keys=keys, ident=args.ident).run()
+    return runtime.Runner(Router(listen), bus, keys=keys, ident=args.ident).run()
+
+
+def configured_listen(options) -> tuple[str, ...]:
+    """The listen endpoints a Zenoh config file names."""
+    import json
+
+    path = options.resolve_file("router")
+    if path is None:
+        return ()
+    import zenoh
+
+    try:
+        endpoints = json.loads(zenoh.Config.from_file(str(path)).get_json("listen/endpoints"))
+    except (zenoh.ZError, ValueError) as exc:
+        raise BusError(f"bad zenoh configuration in {path}: {exc}") from None
+    if isinstance(endpoints, dict):  # per-mode form: {router: [...], peer: [...]}
+        endpoints = endpoints.get("router", [])
+    return tuple(endpoints)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
 import logging
 import os
@@ -37,6 +38,7 @@ import sys
 import threading
 import time
 import traceback
+import typing
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -174,6 +176,9 @@ class Context:
         """Ask queryables; replies that fail to decode are counted and skipped."""
         if self.bus is None:
             raise RuntimeError("query needs a bus")
+        if self.forbid_sim and touches_sim(selector.partition("?")[0], self.keys.prefix):
+            raise ValueError(f"{self.role} may not query {selector}: operators must never "
+                             "read the simulator's ground truth")
         out = []
         for key, payload in self.bus.query(selector, timeout_s):
             if message_type is None:
@@ -333,36 +338,48 @@ class Runner:
 
     def _loop(self) -> None:
         ctx = self.ctx
+        timer_turn = False  # alternate with input so neither can starve the other
         while ctx.stop_code is None:
-            work: Callable[[], list[Publication]] | None = None
             with self._cond:
-                if self._queries:
-                    served, request = self._queries.popleft()
-                    work = lambda s=served, r=request: self._serve(s, r)  # noqa: E731
-                elif self._reliable:
-                    sub, key, payload = self._reliable.popleft()
-                    work = lambda s=sub, k=key, p=payload: ctx.deliver(s, k, p)  # noqa: E731
-                elif self._latest:
-                    slot = next(iter(self._latest))
-                    sub, payload = self._latest.pop(slot)
-                    work = lambda s=sub, k=slot[1], p=payload: ctx.deliver(s, k, p)  # noqa: E731
+                now = time.monotonic()
+                timer = min(ctx.timers, key=lambda t: t.next_due, default=None)
+                timer_due = timer is not None and timer.next_due <= now
+                has_input = bool(self._queries or self._reliable or self._latest)
+                if timer is not None and timer_due and (timer_turn or not has_input):
+                    # Skip missed periods instead of bursting to catch up.
+                    timer.next_due = max(timer.next_due + timer.period_s, now)
+                    work = functools.partial(ctx.fire, timer)
+                    timer_turn = False
+                elif has_input:
+                    work = self._next_input()
+                    timer_turn = True
                 else:
-                    due = min((t.next_due for t in ctx.timers), default=None)
-                    now = time.monotonic()
-                    if due is not None and due <= now:
-                        timer = min(ctx.timers, key=lambda t: t.next_due)
-                        # Skip missed periods instead of bursting to catch up.
-                        timer.next_due = max(timer.next_due + timer.period_s, now)
-                        work = lambda t=timer: ctx.fire(t)  # noqa: E731
-                    else:
-                        self._cond.wait(timeout=None if due is None else due - now)
-                        continue
+                    wait = None if timer is None else max(0.0, timer.next_due - now)
+                    self._cond.wait(timeout=wait)
+                    continue
             self._publish(work())
+
+    def _next_input(self) -> Callable[[], list[Publication]]:
+        """The next queued input as a thunk (call with the condition held)."""
+        ctx = self.ctx
+        if self._queries:
+            served, request = self._queries.popleft()
+            return lambda: self._serve(served, request)
+        if self._reliable:
+            sub, key, payload = self._reliable.popleft()
+            return lambda: ctx.deliver(sub, key, payload)
+        slot = next(iter(self._latest))
+        sub, payload = self._latest.pop(slot)
+        return lambda: ctx.deliver(sub, slot[1], payload)
 
     def _serve(self, served: Served, request: QueryRequest) -> list[Publication]:
         try:
             for key, msg in self.ctx.answer(served, request.key, request.parameters):
-                request.reply(key, _payload(msg))
+                try:
+                    request.reply(key, _payload(msg))
+                except Exception as exc:  # a bad reply must not take the process down
+                    self.ctx._count_error(f"query:{served.key_expr}", "handler_errors",
+                                          f"reply on {key} failed: {exc}")
         finally:
             request.done()
         return []
@@ -380,8 +397,9 @@ class Runner:
         for key, msg in publications:
             try:
                 payload = _payload(msg)
-                latest_only = isinstance(msg, messages.Frame) and not self.ctx.reliable_frames
-                self.bus.publish(key, payload, latest_only=latest_only)
+                frame = isinstance(msg, messages.Frame)
+                self.bus.publish(key, payload, latest_only=frame and not self.ctx.reliable_frames,
+                                 bulk=frame)
             except Exception as exc:  # a bad key or a closed session must not kill the loop
                 self.ctx._count_error(key, "handler_errors", f"publish failed: {exc}")
                 continue
@@ -391,9 +409,17 @@ class Runner:
         if threading.current_thread() is not threading.main_thread():
             return {}
         previous = {}
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            if self.ctx.stop_code is not None:
+                # A second signal while a handler is stuck (e.g. a camera reconnecting).
+                print(f"{self.ctx.role}: stopping now", file=sys.stderr, flush=True)
+                os._exit(128 + signum)
+            self.request_stop(0)
+
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.getsignal(sig)
-            signal.signal(sig, lambda *_: self.request_stop(0))
+            signal.signal(sig, on_signal)
         return previous
 
 
@@ -417,6 +443,13 @@ def default_ident() -> str:
 
 # ---------------------------------------------------------------------------------------------
 # Command-line entry shared by every operator and edge process.
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error (and a pointer to --help) instead of the usage block."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def add_network_arguments(parser: argparse.ArgumentParser) -> None:
@@ -450,7 +483,7 @@ def setup_logging(level: str) -> None:
 def main(factory: Callable[[Any], Any], argv: list[str] | None, *, role: str,
          settings: type | None = None, description: str = "") -> int:
     """Parse the standard flags (+ a settings dataclass), build the operator, run it."""
-    parser = argparse.ArgumentParser(prog=f"relay run {role}", description=description)
+    parser = ArgumentParser(prog=f"relay run {role}", description=description)
     if settings is not None:
         relay_config.add_arguments(parser, settings)
     add_network_arguments(parser)
@@ -460,8 +493,15 @@ def main(factory: Callable[[Any], Any], argv: list[str] | None, *, role: str,
         cfg = relay_config.load(settings, args) if settings is not None else None
         operator = factory(cfg)
         keys = Keys(args.prefix)
+        if args.ident is not None:
+            check_name(args.ident, "process id")
         bus = ZenohBus.open(network_options(args), role)
+        runner = Runner(operator, bus, keys=keys, ident=args.ident)
     except (ValueError, OSError, BusError) as exc:  # ConfigError and KeySpaceError included
         print(f"relay run {role}: error: {exc}", file=sys.stderr)
         return 2
-    return Runner(operator, bus, keys=keys, ident=args.ident).run()
+    try:
+        return runner.run()
+    except ValueError as exc:  # an operator refusing its own setup (bad key, bad settings)
+        print(f"relay run {role}: error: {exc}", file=sys.stderr)
+        return 2

@@ -64,10 +64,13 @@ class Signal:
 
 
 class Children:
-    """Child processes a test starts; all are killed and reaped at teardown."""
+    """Child processes a test starts; their output is read in the background (so a test can
+    wait for a line with a timeout), and all are killed and reaped at teardown."""
 
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
+        self._lines: dict[int, list[str]] = {}
+        self._changed = threading.Condition()
 
     def relay(self, *args: str, **kwargs) -> subprocess.Popen:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -75,7 +78,32 @@ class Children:
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 **kwargs)
         self.procs.append(proc)
+        self._lines[proc.pid] = []
+        threading.Thread(target=self._pump, args=(proc,), daemon=True).start()
         return proc
+
+    def _pump(self, proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            with self._changed:
+                self._lines[proc.pid].append(line)
+                self._changed.notify_all()
+
+    def wait_for(self, proc: subprocess.Popen, text: str, timeout: float = 30.0) -> bool:
+        """Block until a line of ``proc``'s output contains ``text``."""
+        with self._changed:
+            return self._changed.wait_for(
+                lambda: any(text in line for line in self._lines[proc.pid]), timeout)
+
+    def output(self, proc: subprocess.Popen, timeout: float = 60.0) -> str:
+        """Everything ``proc`` printed, once it has exited (killed after ``timeout``)."""
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+        with self._changed:
+            return "".join(self._lines[proc.pid])
 
     def close(self) -> None:
         for proc in self.procs:

@@ -43,6 +43,7 @@ def test_bad_setting_value():
 def test_bad_flag():
     proc = run_relay("status", "--bogus")
     assert proc.returncode == 2 and "unrecognized arguments" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_unreachable_router():
@@ -71,7 +72,7 @@ class GraphService:
 def test_status_and_graph_over_a_router(router, make_bus):
     graph = m.CameraGraph(("7", "8"), (m.HandoverEdge("7", "8", (10, 20), (30, 40), 12, 5.0),))
     runner = Runner(GraphService(graph), make_bus(), keys=K, ident="g1", install_signals=False)
-    thread = threading.Thread(target=runner.run)
+    thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     try:
         assert runner.started.wait(10)
@@ -91,3 +92,31 @@ def test_status_and_graph_over_a_router(router, make_bus):
         thread.join(10)
     empty = run_relay("graph", "--connect", router.endpoint, "--timeout", "0.5")
     assert empty.returncode == 1 and "no graph service answered" in empty.stderr
+
+
+@pytest.mark.parametrize("args, text", [
+    (["run", "blob-detector", "--cam", "a/b"], "invalid camera id 'a/b'"),
+    (["run", "detection-sink", "--cam", "a/b"], "invalid camera id 'a/b'"),
+    (["run", "blob-detector", "--id", "a*b"], "invalid process id 'a*b'"),
+    (["graph", "--edge", "a/b", "c"], "invalid camera"),
+    (["status", "--prefix", "a//b"], "invalid key prefix chunk"),
+    (["run", "blob-detector", "--threshold", "high"], "invalid int value"),
+])
+def test_bad_names_and_values_give_one_line(args, text):
+    proc = run_relay(*args)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and text in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_router_takes_its_endpoints_from_a_config_file(tmp_path, children):
+    import json
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp_path / "router.json5"
+    conf.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [endpoint]},
+                                "scouting": {"multicast": {"enabled": False}}}))
+    router = children.relay("router", "--zenoh-config", str(conf))
+    assert children.wait_for(router, f"listening on {endpoint}")
+    status = run_relay("status", "--connect", endpoint)
+    assert status.returncode == 0 and "router" in status.stdout

@@ -68,7 +68,7 @@ def test_launch_restarts_a_killed_process_and_stops_all():
     out = io.StringIO()
     launcher = Launcher(flow, out=out, log_level="warning")
     result: list[int] = []
-    thread = threading.Thread(target=lambda: result.append(launcher.run()))
+    thread = threading.Thread(target=lambda: result.append(launcher.run()), daemon=True)
     thread.start()
     bus = None
     try:
@@ -107,3 +107,8 @@ def test_bounded_restarts_give_up():
     text = out.getvalue()
     assert text.count("exited with code 2") == 3
     assert "threshold must be in 0..255" in text and "giving up" in text
+
+
+def test_restart_fields_are_type_checked():
+    with pytest.raises(ConfigError, match=r"restart\.max_restarts: expected a number"):
+        parse_dataflow("{restart: {max_restarts: 'x'}, processes: [{name: 'a', run: 'router'}]}")

@@ -30,19 +30,14 @@ def test_liveliness_follows_a_process(router, make_bus, children, sig, code):
     assert proc.wait(30) == code
     assert changed.wait(lambda: events[-1] == (key, False), timeout=30)
     if sig != signal.SIGKILL:
-        assert "stopped (exit 0)" in proc.stdout.read()
+        assert "stopped (exit 0)" in children.output(proc)
 
 
 def test_smoke_dataflow_end_to_end_with_status(children):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     demo = children.relay("demo", "--listen", endpoint, "--log-level", "info")
-    lines = []
-    for line in demo.stdout:  # the launcher echoes the router's ready line
-        lines.append(line)
-        if "listening on" in line:
-            break
-    else:
-        pytest.fail("demo ended before its router was up:\n" + "".join(lines))
+    # The launcher echoes the router's ready line.
+    assert children.wait_for(demo, "listening on", timeout=30), children.output(demo, 1)
     from relay.bus import ZenohBus, ZenohOptions
 
     bus = ZenohBus.open(ZenohOptions(mode="client", connect=(endpoint,),
@@ -59,8 +54,8 @@ def test_smoke_dataflow_end_to_end_with_status(children):
     listed = {row["role"]: row for row in json.loads(status.stdout)}
     assert roles | {"router"} <= set(listed)
     assert listed["detection-sink"]["id"] == "sink"
-    rest = demo.stdout.read()
-    assert demo.wait(60) == 0, rest
+    rest = children.output(demo, timeout=60)
+    assert demo.returncode == 0, rest
     summary = json.loads(next(ln.split("| ", 1)[1] for ln in rest.splitlines()
                               if '"detections"' in ln))
     assert summary["ok"] and summary["detections"] >= 75 and summary["seen"] >= 75

@@ -54,7 +54,7 @@ class Recorder:
 
 def start(op, bus):
     runner = Runner(op, bus, keys=K, ident="t1", install_signals=False)
-    thread = threading.Thread(target=runner.run)
+    thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     assert runner.started.wait(5)
     return runner, thread
@@ -89,6 +89,7 @@ def test_reliable_inputs_are_all_handled_in_order_and_answered():
                         latest_only=False)
         assert op.changed.wait(lambda: len(op.cmds) == 500)
         assert op.cmds == list(range(500))
+        assert runner.stats.wait_for(lambda st: st.get(K.status("r1")).published == 500, 5)
         statuses = [msg.detail for _, msg in bus.decoded(K.status("r1"))]
         assert statuses == [str(i) for i in range(500)]
     finally:
@@ -169,3 +170,51 @@ def test_harness_drives_an_operator_without_a_network():
     assert h.ctx.stats.get(K.frame("3")).handler_errors == 1
     [(_, det)] = h.send(K.frame("3"), m.Frame("3", 7, 101, 64, 48, jpeg))
     assert det.seen and det.seq == 7
+
+
+def test_a_bad_query_reply_is_counted_and_serving_goes_on():
+    class BadReplier(Recorder):
+        def on_info(self, key, params):
+            return K.status("r1"), m.Status("r1", 0, "idle")  # outside the query's key
+
+    bus, op = FakeBus(), BadReplier()
+    runner, thread = start(op, bus)
+    try:
+        assert bus.query(K.info("3")) == []
+        assert runner.stats.get(f"query:{K.info('3')}").handler_errors == 1
+        bus.publish(K.cmd_vel("r1"), m.encode(m.CmdVel("r1", 0.1, 0, 0, 1)), latest_only=False)
+        assert op.changed.wait(lambda: op.cmds == [1])
+    finally:
+        runner.request_stop()
+        thread.join(5)
+
+
+def test_timers_run_under_a_constant_stream_of_input():
+    class Busy:
+        role = "busy"
+
+        def __init__(self):
+            self.ticks = self.inputs = 0
+
+        def setup(self, ctx):
+            self.ctx = ctx
+            ctx.subscribe(K.goal("r"), m.Goal, self.on_goal)
+            ctx.every(0.001, self.tick)
+
+        def on_goal(self, key, goal):
+            self.inputs += 1
+            return key, goal  # feeds itself: there is always input waiting
+
+        def tick(self):
+            self.ticks += 1
+            if self.ticks == 5:
+                self.ctx.stop(0)
+
+    bus, op = FakeBus(), Busy()
+    runner = Runner(op, bus, keys=K, ident="b", install_signals=False)
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    assert runner.started.wait(5)
+    bus.publish(K.goal("r"), m.encode(m.Goal("r", "3", 1.0, 2.0)), latest_only=False)
+    thread.join(10)
+    assert not thread.is_alive() and op.ticks == 5 and op.inputs > 0

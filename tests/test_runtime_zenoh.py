@@ -19,7 +19,7 @@ def running(make_bus):
     """Start a Recorder on its own client session; yield (op, runner, publisher bus)."""
     op = Recorder()
     runner = Runner(op, make_bus(), keys=K, ident="z1", install_signals=False)
-    thread = threading.Thread(target=runner.run)
+    thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     assert runner.started.wait(10)
     pub = make_bus()
@@ -77,7 +77,7 @@ def test_liveliness_token_follows_the_runner(make_bus):
 
     watcher.watch_alive(K.alive_all(), on_alive)
     runner = Runner(Recorder(), make_bus(), keys=K, ident="lv", install_signals=False)
-    thread = threading.Thread(target=runner.run)
+    thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     key = K.alive("recorder", "lv")
     assert changed.wait(lambda: seen.get(key) is True)
@@ -107,7 +107,7 @@ class TwoKeys:
 def test_order_holds_across_keys_from_one_publisher(make_bus):
     op = TwoKeys()
     runner = Runner(op, make_bus(), keys=K, ident="o1", install_signals=False)
-    thread = threading.Thread(target=runner.run)
+    thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     try:
         assert runner.started.wait(10)

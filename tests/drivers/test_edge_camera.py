@@ -210,8 +210,7 @@ def test_unreadable_file_exits_non_zero_with_one_line_error(tmp_path, children):
     bad.write_bytes(b"this is not a video\n" * 50)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = children.relay("router", "--listen", endpoint)
-    ready = router.stdout.readline()
-    assert "listening on" in ready, ready
+    assert children.wait_for(router, "listening on", timeout=30)
     proc = run_relay("run", "edge-camera", "--cam", "3", "--source", str(bad),
                      "--open-attempts", "2", "--backoff-initial-s", "0.01",
                      "--connect", endpoint, timeout=60)

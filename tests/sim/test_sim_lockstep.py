@@ -24,7 +24,8 @@ class ScriptedController:
         self.bus = bus
         self.poses: list[tuple[float, float, float]] = []
         self.frames: list[int] = []
-        bus.subscribe(K.frame("c"), self.on_frame)
+        # Not on Zenoh's receive thread: this callback publishes.
+        bus.subscribe(K.frame("c"), self.on_frame, direct=False)
         bus.subscribe(K.sim("truth"), self.on_truth)
 
     def on_frame(self, key, payload):
@@ -54,7 +55,7 @@ def run_once(make_bus, scenario):
     assert sim_bus.wait_for_subscribers(K.frame("c"), 10)
     assert sim_bus.wait_for_subscribers(K.sim("truth"), 10)
     runner = Runner(sim, sim_bus, keys=K, ident="sim", install_signals=False)
-    thread = threading.Thread(target=runner.run)
+    thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     thread.join(60)
     assert not thread.is_alive()

@@ -104,8 +104,10 @@ def test_limits_stale_and_foreign_commands(make_room):
         h.tick("pump_fast")
         h.send(K.cmd_vel("tb2"), cmd(5 + _ + 1, 9.0))
     assert sim.world.robot_velocity()[0] == pytest.approx(0.3)
+    stale = sim.robot_edge.stale
     h.send(K.cmd_vel("tb2"), cmd(1, 0.0))  # older seq from the same controller: ignored
-    assert all(c.seq != 1 for _, c in sim.pending_cmds)
+    h.tick("pump_fast")
+    assert sim.robot_edge.stale == stale + 1
     h.send(K.cmd_vel("tb2"), m.CmdVel("other", 0.0, 0.0, 0, 100, "c"))
     assert h.ctx.stats.get(K.cmd_vel("tb2")).handler_errors == 1
 
@@ -134,6 +136,7 @@ def test_fast_clock_waits_for_detections_and_commands(make_room):
     wall = FakeWall()
     sim, h = node(make_room(), clock=wall)
     h.ctx.has_subscribers = lambda key: True  # a detector is listening to every camera
+    sim.detected_cams.add("c")  # ... and answering (as on_start finds it)
     assert [msg.seq for k, msg in h.tick("pump_fast") if k == K.frame("c")] == [0]
     assert h.tick("pump_fast") == []  # waiting for the detection of frame 0
     h.send(K.detection("c"), m.Detection("c", 0, 0, seen=False))
@@ -152,6 +155,42 @@ def test_fast_clock_waits_for_detections_and_commands(make_room):
     wall.t += 2.5
     assert [msg.seq for k, msg in h.tick("pump_fast") if k == K.frame("c")] == [4]
     assert sim.lockstep_timeouts == 1
+    # Camera c's detector is presumed gone: frame 4 is not awaited, until it answers again.
+    h.send(K.cmd_vel("tb2"), cmd(2, 0.1, stamp=400_000_000))
+    assert [msg.seq for k, msg in h.tick("pump_fast") if k == K.frame("c")] == [5]
+    h.send(K.detection("c"), m.Detection("c", 5, 500_000_000, seen=False))
+    h.send(K.cmd_vel("tb2"), cmd(3, 0.1, stamp=500_000_000))
+    assert [msg.seq for k, msg in h.tick("pump_fast") if k == K.frame("c")] == [6]
+    assert h.tick("pump_fast") == []  # awaited again
+
+
+def test_a_silent_frame_subscriber_costs_one_timeout_at_most(make_room):
+    wall = FakeWall()
+    sim, h = node(make_room(), clock=wall)
+    h.ctx.has_subscribers = lambda key: True  # e.g. a viewer that never sends detections
+    sim.detected_cams.add("c")
+    h.tick("pump_fast")
+    assert h.tick("pump_fast") == []
+    wall.t += 2.5
+    for seq in (1, 2, 3):
+        assert [msg.seq for k, msg in h.tick("pump_fast") if k == K.frame("c")] == [seq]
+    assert sim.lockstep_timeouts == 1
+
+
+def test_a_restarted_controller_is_obeyed_after_the_watchdog(make_room):
+    sim, h = node(make_room())
+    h.tick("pump_fast")
+    for i in range(5):
+        h.send(K.cmd_vel("tb2"), cmd(100 + i, 0.2, stamp=10**9 + i))
+        h.tick("pump_fast")
+    for _ in range(8):  # the controller dies: the watchdog stops the base
+        h.tick("pump_fast")
+    assert sim.world.robot_velocity() == (0.0, 0.0)
+    x = sim.world.robot_pose()[0]
+    for i in range(5):  # it restarts with seq and stamps from zero
+        h.send(K.cmd_vel("tb2"), cmd(i, 0.2, stamp=i))
+        h.tick("pump_fast")
+    assert sim.world.robot_pose()[0] > x + 0.02
 
 
 def test_duration_stops_the_process(make_room):
