@@ -56,11 +56,18 @@ class BlobDetector:
         ctx.subscribe(ctx.keys.frame(self.settings.cam), Frame, self.on_frame)
 
     def on_frame(self, key: str, frame: Frame):
-        grey = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+        # Half-resolution decoding (done inside libjpeg) is four times less work.
+        grey = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_2)
         if grey is None:
             raise ValueError(f"frame {frame.cam}/{frame.seq} is not a decodable JPEG")
-        found = find_blob(grey, self.settings.threshold, self.settings.min_area)
-        bbox, centre = found if found else (None, None)
+        scale = frame.width / grey.shape[1]
+        found = find_blob(grey, self.settings.threshold,
+                          max(1, round(self.settings.min_area / scale**2)))
+        bbox, centre = (None, None)
+        if found:
+            # Back to full-resolution pixels (centres at integers in both images).
+            bbox = tuple((c + 0.5) * scale - 0.5 for c in found[0])
+            centre = tuple((c + 0.5) * scale - 0.5 for c in found[1])
         return self.ctx.keys.detection(frame.cam), Detection(
             cam=frame.cam, seq=frame.seq, stamp_ns=frame.stamp_ns, seen=found is not None,
             bbox=bbox, center=centre, score=1.0 if found else 0.0, width=frame.width,
