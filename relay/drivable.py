@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,6 +29,8 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+
+from relay.atomic import write_atomic
 
 MASK_FORMAT = "robot-relay/drivable"
 MASK_VERSION = 1
@@ -356,28 +357,6 @@ def decode_mask_png(data: bytes) -> np.ndarray:
     return np.where(img > 127, 255, 0).astype(np.uint8)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temp file in the same folder, fsync, then rename over ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:  # make the rename itself durable
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-
-
 def sidecar_path(path: str | os.PathLike[str]) -> Path:
     """The JSON metadata file stored next to a mask PNG (``mask.png`` -> ``mask.json``)."""
     return Path(path).with_suffix(".json")
@@ -397,8 +376,8 @@ def save_mask(path: str | os.PathLike[str], mask: np.ndarray, meta: dict[str, An
             "width": int(mask.shape[1]), "height": int(mask.shape[0]),
             "created_ns": int(meta.get("created_ns", time.time_ns()))}
     try:
-        _atomic_write(sidecar_path(p), json.dumps(side, indent=1, sort_keys=True).encode())
-        _atomic_write(p, png)
+        write_atomic(sidecar_path(p), json.dumps(side, indent=1, sort_keys=True).encode())
+        write_atomic(p, png)
     except OSError as e:
         raise DrivableError(f"cannot store drivable mask {p}: {e}") from None
 

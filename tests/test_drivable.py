@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-import relay.drivable as drivable
+import relay.atomic as atomic
 from relay.drivable import (
     DrivableError,
     DrivableSettings,
@@ -196,7 +196,7 @@ def test_failed_write_leaves_the_old_mask(tmp_path: Path,
     def crash(fd: int) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(drivable.os, "fsync", crash)
+    monkeypatch.setattr(atomic.os, "fsync", crash)
     with pytest.raises(DrivableError, match="No space left"):
         save_mask(path, 255 - mask, {"cam": "7"})
     monkeypatch.undo()
