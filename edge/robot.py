@@ -46,9 +46,9 @@ from edge.drivers.ros2 import Ros2TwistDriver, ros2dds_topic_key
 from relay import runtime
 from relay.config import setting
 from relay.keys import check_name
-from relay.messages import CmdVel
+from relay.messages import CmdVel, SimDrive, encode
 
-BACKENDS = ("kobuki", "ros2", "log")
+BACKENDS = ("kobuki", "ros2", "sim", "log")
 #: Consecutive control ticks whose driver call failed before the process exits 1 (so that
 #: ``relay launch`` restarts it and the port is reopened); at 20 Hz about one second.
 MAX_DRIVER_FAILURES = 20
@@ -63,7 +63,8 @@ class BackendError(OSError):
 class RobotSettings:
     robot: str = setting("", "robot id (required), one key chunk, e.g. tb2")
     backend: str = setting("log", "base driver: kobuki (serial), ros2 (Twist via "
-                                  "zenoh-bridge-ros2dds) or log (no hardware, dry run)")
+                                  "zenoh-bridge-ros2dds), sim (the simulator's robot, run "
+                                  "with --robot-edge external) or log (dry run)")
     port: str = setting("/dev/ttyUSB0", "kobuki: serial port device")
     topic: str = setting("/cmd_vel", "ros2: Twist topic name")
     namespace: str = setting("", "ros2: the bridge's namespace (its -n flag); empty = none")
@@ -198,6 +199,8 @@ class RobotEdge:
     def setup(self, ctx: runtime.Context) -> None:
         self.ctx = ctx
         self.key = ctx.keys.cmd_vel(self.settings.robot)
+        if isinstance(self.driver, SimBaseDriver):
+            self.driver.key = ctx.keys.sim("robot", self.settings.robot, "drive")
         ctx.subscribe(self.key, CmdVel, self.on_cmd_vel)
         ctx.every(1.0 / self.settings.rate, self.control)
         ctx.log.info("robot %s: %s backend, limits %.2f m/s %.2f rad/s, watchdog %.2f s",
@@ -250,7 +253,38 @@ def open_driver(settings: RobotSettings,
         if publish is None:
             raise ValueError("the ros2 backend needs a publish callback")
         return Ros2TwistDriver(publish, settings.topic, settings.namespace)
+    if settings.backend == "sim":
+        if publish is None:
+            raise ValueError("the sim backend needs a publish callback")
+        return SimBaseDriver(settings.robot, publish)
     return LogDriver(f"robot {settings.robot}")
+
+
+class SimBaseDriver:
+    """The simulated robot's base, over the bus (``relay run sim --robot-edge external``).
+
+    Lets the robot edge of a simulated robot run as its own process, on any host, exactly
+    as it would for a real base; the key is set once the runtime knows the site prefix.
+    """
+
+    def __init__(self, robot: str, publish: Callable[[str, bytes], None]) -> None:
+        self.robot = robot
+        self.publish = publish
+        self.key: str | None = None
+        self.seq = 0
+
+    def send(self, v: float, w: float) -> None:
+        if self.key is None:
+            raise RuntimeError("the sim base has no key yet (setup has not run)")
+        self.seq += 1
+        self.publish(self.key, encode(SimDrive(self.robot, float(v), float(w), self.seq)))
+
+    def stop(self) -> None:
+        self.send(0.0, 0.0)
+
+    def close(self) -> None:
+        if self.key is not None:
+            self.stop()
 
 
 def main(argv: list[str] | None = None) -> int:

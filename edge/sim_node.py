@@ -56,6 +56,7 @@ from relay.messages import (
     Frame,
     SimCameraTruth,
     SimCollision,
+    SimDrive,
     SimTruth,
     Status,
 )
@@ -87,9 +88,16 @@ class SimSettings:
     duration_s: float = setting(0.0, "stop after this much simulated time (s); 0 = never")
     start: tuple[float, ...] = setting((), "start pose x y theta_deg (m, m, deg)")
     publish_truth: bool = setting(True, "publish ground truth under <prefix>/sim/")
+    robot_edge: str = setting("internal", "internal: take cmd_vel here; external: take "
+                              "governed commands from `relay run edge-robot --backend sim`")
 
     def __post_init__(self) -> None:
         check_name(self.robot, "robot id")
+        if self.robot_edge not in ("internal", "external"):
+            raise ValueError(f"robot_edge must be internal or external, got {self.robot_edge!r}")
+        if self.robot_edge == "external" and self.clock != "realtime":
+            # The external edge's watchdog runs on its own wall clock.
+            raise ValueError("robot_edge external needs clock realtime")
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         for name in ("command_latency_s", "duration_s"):
@@ -119,14 +127,15 @@ class SimNode:
             self.world.place_robot(x, y, math.radians(theta_deg))
         spec = self.world.scenario.robot
         # The simulated robot's edge: the same ordering, limits and watchdog as a real one.
-        self.robot_edge = RobotEdgeCore(SafetyGovernor(GovernorConfig(
+        self.edge_core = RobotEdgeCore(SafetyGovernor(GovernorConfig(
             max_linear=spec.max_linear, max_angular=spec.max_angular,
             timeout_s=settings.watchdog_s)), _WorldBase(self.world))
         self.wall_clock = wall_clock
         self.seq = dict.fromkeys(self.cams, 0)
         self.period_ns = {c: round(1e9 / self.world.camera(c).fps) for c in self.cams}
         self.next_frame_ns = dict.fromkeys(self.cams, self.world.time_ns)
-        self.pending_cmds: list[tuple[int, CmdVel]] = []  # (apply at sim ns, command)
+        self.pending_cmds: list[tuple[int, CmdVel | SimDrive]] = []  # (apply at sim ns, cmd)
+        self.last_drive_ns = 0  # external robot edge: when its last command acted
         self.next_control_ns = self.world.time_ns
         self.reported_collisions = 0
         self.engaged = False
@@ -145,7 +154,11 @@ class SimNode:
     def setup(self, ctx: runtime.Context) -> None:
         self.ctx = ctx
         k = ctx.keys
-        ctx.subscribe(k.cmd_vel(self.settings.robot), CmdVel, self.on_cmd_vel)
+        if self.settings.robot_edge == "external":
+            ctx.subscribe(k.sim("robot", self.settings.robot, "drive"), SimDrive,
+                          self.on_drive)
+        else:
+            ctx.subscribe(k.cmd_vel(self.settings.robot), CmdVel, self.on_cmd_vel)
         ctx.subscribe(k.status(self.settings.robot), Status, self.on_status)
         if self.settings.clock == "fast":
             ctx.reliable_frames = True  # lockstep paces the frames: losing one stalls a tick
@@ -184,6 +197,13 @@ class SimNode:
                 and cmd.stamp_ns >= self.await_cmd_from):
             self.await_cmd_from = None
         self.control_cam = cmd.cam or self.control_cam
+
+    def on_drive(self, key: str, drive: SimDrive) -> None:
+        """A governed command from an external robot edge: acts after the latency."""
+        if drive.robot != self.settings.robot:
+            raise ValueError(f"drive command for robot {drive.robot!r} on {key}")
+        apply_at = self.world.time_ns + round(self.settings.command_latency_s * 1e9)
+        self.pending_cmds.append((apply_at, drive))
 
     def on_status(self, key: str, status: Status) -> None:
         # Engagement counts from the next tick on (see the module docstring).
@@ -256,8 +276,15 @@ class SimNode:
         due = [c for t, c in self.pending_cmds if t <= now_ns]
         self.pending_cmds = [(t, c) for t, c in self.pending_cmds if t > now_ns]
         for cmd in due:
-            self.robot_edge.on_command(cmd, now_ns / 1e9)
-        self.robot_edge.tick(now_ns / 1e9)
+            if isinstance(cmd, SimDrive):
+                self.last_drive_ns = now_ns
+                self.world.set_command(cmd.v, cmd.w)
+            else:
+                self.edge_core.on_command(cmd, now_ns / 1e9)
+        if self.settings.robot_edge == "internal":
+            self.edge_core.tick(now_ns / 1e9)
+        elif now_ns - self.last_drive_ns > self.settings.watchdog_s * 1e9:
+            self.world.set_command(0.0, 0.0)  # the external edge went quiet
         while self.next_control_ns <= now_ns:
             self.next_control_ns += CONTROL_PERIOD_NS
 

@@ -459,6 +459,18 @@ class SimCollision:
     TAG: ClassVar[str]
 
 
+@message("sim_drive")
+@dataclass(frozen=True)
+class SimDrive:
+    """A governed base command from an ``edge-robot --backend sim`` to the simulator."""
+
+    robot: str
+    v: float  # m/s
+    w: float  # rad/s
+    seq: int
+    TAG: ClassVar[str]
+
+
 MESSAGE_TYPES: tuple[type, ...] = tuple(_REGISTRY.values())
 
 

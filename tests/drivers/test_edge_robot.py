@@ -176,7 +176,7 @@ def test_on_stop_sends_a_final_stop_and_closes(clock):
 @pytest.mark.parametrize(("changes", "match"), [
     ({"robot": ""}, "robot must be set"),
     ({"robot": "a b"}, "invalid robot id"),
-    ({"backend": "roomba"}, "backend must be one of kobuki, ros2, log"),
+    ({"backend": "roomba"}, "backend must be one of kobuki, ros2, sim, log"),
     ({"rate": 0.0}, r"rate must be in \(0, 1000\] Hz"),
     ({"max_linear": 0.0}, "max_linear must be a finite number > 0"),
     ({"max_angular_accel": -1.0}, "max_angular_accel must be >= 0"),
@@ -295,3 +295,15 @@ def test_log_driver_refuses_commands_after_close():
     driver.close()
     with pytest.raises(RuntimeError, match="closed"):
         driver.send(0.1, 0.0)
+
+
+def test_sim_backend_sends_governed_commands_to_the_simulator(clock):
+    _edge, h = make(clock, backend="sim")
+    h.send(KEY, Commands()(1.0, 0.5))  # governed to (0.3, 0.15)
+    (key, payload), = h.tick()
+    assert key == K.sim("robot", "tb2", "drive")
+    drive = messages.decode(payload, messages.SimDrive)
+    assert (drive.robot, drive.v, drive.w) == ("tb2", pytest.approx(0.3), pytest.approx(0.15))
+    clock.advance(0.5)
+    (key, payload), = h.tick()  # the watchdog stop
+    assert messages.decode(payload, messages.SimDrive).v == 0.0

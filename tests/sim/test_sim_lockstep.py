@@ -71,3 +71,42 @@ def test_fast_clock_is_lockstep_and_reproducible(make_bus, make_room):
     assert a.frames == list(range(30))  # every frame of 3 s at 10 fps, none skipped
     assert len(a.poses) == 30 and a.poses == b.poses
     assert math.dist(a.poses[0][:2], a.poses[-1][:2]) > 0.4  # it really drove
+
+
+def test_an_edge_robot_process_can_drive_the_simulated_base(make_bus, make_room):
+    """`edge-robot --backend sim` in front of `sim --robot-edge external`, over a router."""
+    from support import Signal
+
+    from edge.robot import RobotEdge, RobotSettings
+
+    sim = SimNode(SimSettings(clock="realtime", robot_edge="external"),
+                  world=World.from_scenario(make_room()))
+    edge = RobotEdge(RobotSettings(robot="tb2", backend="sim"))
+    runners = [Runner(sim, make_bus(), keys=K, ident="sim", install_signals=False),
+               Runner(edge, make_bus(), keys=K, ident="edge", install_signals=False)]
+    threads = [threading.Thread(target=r.run, daemon=True) for r in runners]
+    for t in threads:
+        t.start()
+    watcher = make_bus()
+    poses: list[tuple[float, float, float]] = []
+    moved = Signal()
+    watcher.subscribe(K.sim("truth"), lambda k, p: (
+        poses.append(m.decode(p, m.SimTruth).pose), moved.update()))
+    try:
+        pub = make_bus()
+        assert pub.wait_for_subscribers(K.cmd_vel("tb2"), 10)
+        seq = 0
+
+        def far_enough():
+            return bool(poses) and poses[-1][0] > 2.05
+
+        while not moved.wait(far_enough, timeout=0.1) and seq < 100:  # 10 Hz commands
+            pub.publish(K.cmd_vel("tb2"), m.encode(m.CmdVel("tb2", 0.3, 0.0, seq, seq, "c")),
+                        latest_only=False)
+            seq += 1
+        assert far_enough(), poses[-1:]
+    finally:
+        for r in runners:
+            r.request_stop()
+        for t in threads:
+            t.join(10)

@@ -104,10 +104,10 @@ def test_limits_stale_and_foreign_commands(make_room):
         h.tick("pump_fast")
         h.send(K.cmd_vel("tb2"), cmd(5 + _ + 1, 9.0))
     assert sim.world.robot_velocity()[0] == pytest.approx(0.3)
-    stale = sim.robot_edge.stale
+    stale = sim.edge_core.stale
     h.send(K.cmd_vel("tb2"), cmd(1, 0.0))  # older seq from the same controller: ignored
     h.tick("pump_fast")
-    assert sim.robot_edge.stale == stale + 1
+    assert sim.edge_core.stale == stale + 1
     h.send(K.cmd_vel("tb2"), m.CmdVel("other", 0.0, 0.0, 0, 100, "c"))
     assert h.ctx.stats.get(K.cmd_vel("tb2")).handler_errors == 1
 
@@ -238,3 +238,25 @@ def test_realtime_clock_follows_the_wall_clock_with_command_latency(make_room):
     wall.t += 0.04
     out = h.tick("pump_realtime")  # no frame falls due before t = 0.3 s
     assert [k for k, _ in out if k == K.frame("c")] == [] and sim.world.time_ns == 290_000_000
+
+
+def test_an_external_robot_edge_drives_the_simulated_base(make_room):
+    wall = FakeWall()
+    sim = SimNode(SimSettings(clock="realtime", robot_edge="external", command_latency_s=0.0),
+                  world=World.from_scenario(make_room()), wall_clock=wall)
+    h = OperatorHarness(sim)
+    assert next(s.key_expr for s in h.ctx.subscriptions) == K.sim("robot", "tb2", "drive")
+    h.tick("pump_realtime")
+    for i in range(10):  # 1 s of governed commands from the edge at 10 Hz
+        h.send(K.sim("robot", "tb2", "drive"), m.SimDrive("tb2", 0.2, 0.0, i))
+        wall.t += 0.1
+        h.tick("pump_realtime")
+    moved = sim.world.robot_pose()[0] - 2.0
+    assert moved > 0.1
+    wall.t += 1.0  # the edge went quiet: the simulator's own watchdog stops the base
+    h.tick("pump_realtime")
+    wall.t += 1.0
+    h.tick("pump_realtime")
+    assert sim.world.robot_velocity() == (0.0, 0.0)
+    with pytest.raises(ConfigError, match="needs clock realtime"):
+        load(SimSettings, robot_edge="external", clock="fast")
