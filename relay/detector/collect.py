@@ -1,0 +1,362 @@
+"""Installation data collection against the simulator ``World``, in process.
+
+This is the learning side of an install; the over-the-network version (frames from the
+camera edge, commands to the robot edge) will drive the same steps through the bus.
+
+Per camera, three datasets, each a directory of chunk files ``<kind>_<nnn>.npz`` written
+atomically (temp + fsync + os.replace), so an interrupted collection keeps every chunk
+written so far and a rerun skips them:
+
+- ``spins``: one chunk per spin location. The robot is placed at a location (standing in
+  for the installer driving it there) and turns ``spin_turns`` full turns in place. Labels
+  come only from the first and last frame (here from the scorer, as a person would draw
+  them); the rest are interpolated (:func:`relay.detector.labels.interpolate_boxes`).
+- ``negatives``: frames with the robot out of view (the installer drives it away).
+- ``walk``: random environment walks driven by the trained position detector only. The
+  robot drives straight inside an image-space boundary, turns by a random angle when its
+  detected centre leaves it, and goes on. The boundary defaults to the true drivable mask
+  eroded by ``boundary_margin_px`` (a stand-in for the polygon a user draws; the system
+  proper would take it from the drivable-region step). Chunks store detections and the
+  commands; heading labels come from motion at training time
+  (:func:`relay.detector.labels.headings_from_track`).
+
+Chunk arrays: ``jpeg`` (uint8, all frames' JPEG bytes concatenated) with ``jpeg_off``
+(int64, N+1 offsets), ``stamp_ns`` (int64, N). Spins add ``boxes`` (N, 4) and
+``centers`` (N, 2) px; walks add ``seen`` (N,), ``det_center`` (N, 2), ``det_box`` (N, 4)
+(NaN where not seen), ``cmd`` (N, 2) (v m/s, w rad/s) and ``straight`` (N,).
+
+Ground truth is read only where a person would act (placing the robot, drawing the two
+boxes of a spin, confirming the robot is out of view) and, in :func:`collect_walk`, to
+score the labels in the returned summary; never for control or labels of the walk.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from relay.atomic import write_atomic
+from relay.detector.labels import interpolate_boxes
+
+Progress = Callable[[str, int, int], None]  # (stage, done, total)
+
+
+@dataclass(frozen=True)
+class CollectSettings:
+    n_spins: int = 5  # spin locations per camera
+    spin_turns: float = 3.0  # full turns per spin
+    spin_rate: float = 1.5  # rad/s commanded (clipped by the robot's limit)
+    n_negatives: int = 120  # frames without the robot
+    walk_frames: int = 2400  # frames of random walk (4 min at 10 fps)
+    walk_speed: float = 0.3  # m/s straight-line speed
+    turn_rate: float = 1.5  # rad/s when turning at the boundary
+    boundary_margin_px: int = 12  # drivable mask eroded by this much -> walk boundary
+    settle_frames: int = 4  # frames after a turn before motion counts as straight
+    chunk_frames: int = 200  # walk frames per chunk file
+    seed: int = 0
+
+
+# -- chunk files ----------------------------------------------------------------------------
+
+def save_chunk(path: Path, **arrays: np.ndarray) -> None:
+    """np.savez, written atomically: an interrupted collection keeps whole chunks only."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_atomic(path, buf.getvalue())
+
+
+def pack_jpegs(frames: list[np.ndarray], quality: int) -> dict[str, np.ndarray]:
+    """JPEG-encode frames (as the camera edge would) into ``jpeg`` + ``jpeg_off`` arrays."""
+    blobs = []
+    for f in frames:
+        ok, buf = cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding failed")
+        blobs.append(buf.ravel())
+    off = np.zeros(len(blobs) + 1, np.int64)
+    off[1:] = np.cumsum([len(b) for b in blobs])
+    data = np.concatenate(blobs) if blobs else np.zeros(0, np.uint8)
+    return {"jpeg": data, "jpeg_off": off}
+
+
+def unpack_jpegs(chunk: Any) -> list[np.ndarray]:
+    data, off = chunk["jpeg"], chunk["jpeg_off"]
+    return [cv2.imdecode(data[off[i]:off[i + 1]], cv2.IMREAD_COLOR) for i in range(len(off) - 1)]
+
+
+def chunks(root: Path, kind: str) -> list[Path]:
+    return sorted(Path(root).glob(f"{kind}_[0-9][0-9][0-9].npz"))
+
+
+def load_kind(root: Path, kind: str) -> list[dict[str, np.ndarray]]:
+    """All chunks of one kind, as dicts of arrays (frames not yet decoded)."""
+    out = []
+    for p in chunks(root, kind):
+        with np.load(p) as z:
+            out.append({k: z[k] for k in z.files})
+    return out
+
+
+def jpeg_roundtrip(frame: np.ndarray, quality: int) -> np.ndarray:
+    """What a detector behind the network sees of a rendered frame."""
+    _ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+# -- spins and negatives --------------------------------------------------------------------
+
+def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 2) floor points (m) whose pixels are spread over the camera's viewable floor.
+
+    Farthest-point sampling in pixel space, starting from the point nearest the median
+    pixel, so the spins cover near and far (large and small robot) parts of the view.
+    """
+    pts = world.viewable_positions(cam, margin_px=8.0)
+    if len(pts) < n:
+        raise RuntimeError(f"camera {cam}: only {len(pts)} viewable floor points")
+    z = world.scenario.robot.base_height
+    uv = np.array([world.pixel_of(cam, x, y, z, occluded_ok=True) for x, y in pts], float)
+    # Drop the most extreme 3 % so the spin stays fully in view with actuation drift.
+    keep = np.linalg.norm(uv - np.median(uv, 0), axis=1)
+    keep = keep <= np.quantile(keep, 0.97)
+    pts, uv = pts[keep], uv[keep]
+    first = int(np.argmin(np.linalg.norm(uv - np.median(uv, 0), axis=1)))
+    chosen = [first]
+    d = np.linalg.norm(uv - uv[first], axis=1)
+    for _ in range(n - 1):
+        k = int(np.argmax(d + rng.uniform(0, 1e-3, len(d))))
+        chosen.append(k)
+        d = np.minimum(d, np.linalg.norm(uv - uv[k], axis=1))
+    return pts[chosen]
+
+
+def collect_spins(world: Any, cam: str, root: Path, s: CollectSettings,
+                  progress: Progress | None = None) -> dict[str, Any]:
+    """Labelled spins for one camera into ``root/spins_<k>.npz``; skips existing chunks."""
+    rng = np.random.default_rng([s.seed, 11])
+    fps = world.scenario.camera(cam).fps
+    q = world.scenario.sensor.jpeg_quality
+    locs = spin_locations(world, cam, s.n_spins, rng)
+    rate = min(s.spin_rate, world.scenario.robot.max_angular)
+    accel = world.scenario.robot.angular_accel
+    n_frames = math.ceil((2 * math.pi * s.spin_turns / rate + rate / accel) * fps) + 1
+    written = 0
+    for k, (x, y) in enumerate(locs):
+        path = Path(root) / f"spins_{k:03d}.npz"
+        theta = float(rng.uniform(-math.pi, math.pi))  # drawn even when skipping: resumable
+        if path.exists():
+            continue
+        world.place_robot(float(x), float(y), theta)
+        world.set_command(0.0, rate)
+        frames, stamps = [], []
+        first = world.truth(cam)
+        for i in range(n_frames):
+            if i:
+                world.step(1.0 / fps)
+            frames.append(world.render(cam))
+            stamps.append(world.time_ns)
+        last = world.truth(cam)
+        world.set_command(0.0, 0.0)
+        if first.bbox is None or last.bbox is None or first.center is None:
+            raise RuntimeError(f"camera {cam}: spin {k} at ({x:.2f}, {y:.2f}) not in view")
+        # The person's labels: two boxes and two centre clicks; the rest interpolated.
+        boxes = interpolate_boxes(first.bbox, last.bbox, n_frames)
+        centers = interpolate_boxes(first.center, last.center, n_frames)
+        save_chunk(path, **pack_jpegs(frames, q), stamp_ns=np.array(stamps, np.int64),
+                   boxes=boxes.astype(np.float32), centers=centers.astype(np.float32),
+                   floor_xy=np.array([x, y], np.float32))
+        written += 1
+        if progress:
+            progress("spins", k + 1, len(locs))
+    return {"spin_locations": len(locs), "spin_frames": int(n_frames * len(locs)),
+            "spins_written": written}
+
+
+def _out_of_view_positions(world: Any, cam: str, n: int, rng: np.random.Generator
+                           ) -> list[tuple[float, float]]:
+    """Reachable floor points where the robot is entirely out of this camera's view."""
+    xs = [p[0] for r in world.scenario.rooms for p in r.polygon]
+    ys = [p[1] for r in world.scenario.rooms for p in r.polygon]
+    out: list[tuple[float, float]] = []
+    for _ in range(200 * n):
+        if len(out) >= n:
+            break
+        x, y = rng.uniform(min(xs), max(xs)), rng.uniform(min(ys), max(ys))
+        if not world.is_reachable(x, y):
+            continue
+        try:
+            world.place_robot(x, y, float(rng.uniform(-math.pi, math.pi)))
+        except ValueError:
+            continue
+        t = world.truth(cam)
+        if t.visible_fraction == 0.0 and t.bbox is None:
+            out.append((x, y))
+    return out
+
+
+def collect_negatives(world: Any, cam: str, root: Path, s: CollectSettings,
+                      progress: Progress | None = None) -> dict[str, Any]:
+    """Frames without the robot into ``root/negatives_000.npz`` (skipped if present)."""
+    path = Path(root) / "negatives_000.npz"
+    if path.exists():
+        return {"negatives": len(np.load(path)["stamp_ns"])}
+    rng = np.random.default_rng([s.seed, 12])
+    fps = world.scenario.camera(cam).fps
+    spots = _out_of_view_positions(world, cam, max(4, s.n_negatives // 10), rng)
+    frames, stamps = [], []
+    if spots:
+        for i in range(s.n_negatives):
+            x, y = spots[i % len(spots)]
+            world.place_robot(x, y, float(rng.uniform(-math.pi, math.pi)))
+            world.step(1.0 / fps)  # new time -> new sensor noise and flicker
+            frames.append(world.render(cam))
+            stamps.append(world.time_ns)
+            if progress and (i + 1) % 40 == 0:
+                progress("negatives", i + 1, s.n_negatives)
+    save_chunk(path, **pack_jpegs(frames, world.scenario.sensor.jpeg_quality),
+               stamp_ns=np.array(stamps, np.int64))
+    return {"negatives": len(frames)}
+
+
+# -- random environment walks ---------------------------------------------------------------
+
+def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
+    """HxW bool walk boundary (see module doc): drivable pixels, eroded by margin_px, where
+    the whole robot stays in view (pixels of World.viewable_positions, the robot centre
+    projected at base height, closed over the 5 cm grid)."""
+    m = world.drivable_mask(cam)
+    k = 2 * margin_px + 1
+    m = cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+    view = np.zeros_like(m, np.uint8)
+    z = world.scenario.robot.base_height
+    for x, y in world.viewable_positions(cam, margin_px=8.0):
+        uv = world.pixel_of(cam, float(x), float(y), z, occluded_ok=True)
+        if uv is not None:
+            view[round(uv[1]), round(uv[0])] = 255
+    view = cv2.morphologyEx(view, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
+    view = cv2.erode(view, np.ones((3, 3), np.uint8))
+    return m & (view > 0)
+
+
+class _Walker:
+    """Image-space random walk state machine on detected centres only."""
+
+    def __init__(self, boundary: np.ndarray, s: CollectSettings, fps: float,
+                 rng: np.random.Generator):
+        self.b, self.s, self.fps, self.rng = boundary, s, fps, rng
+        self.turn_left = 0  # frames of turning still to do
+        self.turn_w = 0.0
+        self.grace = 0  # frames after a turn during which leaving the boundary is tolerated
+        self.unseen = 0
+        self.straight_for = 0
+
+    def inside(self, c: tuple[float, float]) -> bool:
+        h, w = self.b.shape
+        iu, iv = round(c[0]), round(c[1])
+        return 0 <= iu < w and 0 <= iv < h and bool(self.b[iv, iu])
+
+    def _start_turn(self, angle: float) -> None:
+        w = math.copysign(self.s.turn_rate, angle)
+        self.turn_w = w
+        self.turn_left = max(1, round(abs(angle) / self.s.turn_rate * self.fps))
+        self.grace = round(1.5 * self.fps)
+        self.straight_for = 0
+
+    def command(self, seen: bool, center: tuple[float, float] | None) -> tuple[float, float]:
+        """(v, w) for the next frame interval given this frame's detection."""
+        self.unseen = 0 if seen else self.unseen + 1
+        if self.turn_left > 0:
+            self.turn_left -= 1
+            return 0.0, self.turn_w
+        if self.grace > 0:
+            self.grace -= 1
+        lost = not seen and self.unseen >= 3
+        out = seen and center is not None and not self.inside(center)
+        if (lost or out) and self.grace == 0:
+            if lost:  # it drove out of sight: turn round and come back the way it went
+                angle = math.pi + self.rng.uniform(-0.3, 0.3)
+            else:  # a random turn, biased to turn away (90..270 deg) so the walk goes on
+                angle = self.rng.uniform(math.pi / 2, 3 * math.pi / 2)
+            self._start_turn(float(angle * self.rng.choice([-1, 1])))
+            self.turn_left -= 1
+            return 0.0, self.turn_w
+        self.straight_for += 1
+        return self.s.walk_speed, 0.0
+
+
+def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSettings,
+                 boundary: np.ndarray | None = None, start_xy: tuple[float, float] | None = None,
+                 progress: Progress | None = None) -> dict[str, Any]:
+    """Random walk driven by ``detector`` (a :class:`relay.detector.model.Detector`).
+
+    Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing chunks count towards
+    ``walk_frames`` (a rerun continues where an interrupted one stopped, with a new walk).
+    If the robot stays unseen for 10 s it is put back at ``start_xy`` (the installer).
+    """
+    root = Path(root)
+    done = chunks(root, "walk")
+    have = sum(len(np.load(p)["stamp_ns"]) for p in done)
+    k = len(done)
+    rng = np.random.default_rng([s.seed, 13, k])
+    fps = world.scenario.camera(cam).fps
+    q = world.scenario.sensor.jpeg_quality
+    if boundary is None:
+        boundary = default_boundary(world, cam, s.boundary_margin_px)
+    if start_xy is None:
+        start_xy = tuple(spin_locations(world, cam, 1, rng)[0])
+    world.place_robot(start_xy[0], start_xy[1], float(rng.uniform(-math.pi, math.pi)))
+    walker = _Walker(boundary, s, fps, rng)
+    buf: dict[str, list] = {k_: [] for k_ in ("frame", "stamp", "seen", "c", "b", "cmd",
+                                               "straight")}
+    resets, t0, err, missed = 0, time.perf_counter(), [], 0
+    n_new = max(0, s.walk_frames - have)
+    for i in range(n_new):
+        frame = world.render(cam)
+        o = detector.detect(jpeg_roundtrip(frame, q), with_heading=False)
+        v, w = walker.command(o.seen, o.center)
+        straight = w == 0.0 and walker.straight_for > s.settle_frames
+        t = world.truth(cam)  # scoring the detections only (summary), never acted on
+        if o.seen and t.visible and t.center is not None:
+            err.append(math.dist(o.center, t.center))
+        missed += (not o.seen) and t.visible_fraction >= 0.99
+        buf["frame"].append(frame)
+        buf["stamp"].append(world.time_ns)
+        buf["seen"].append(o.seen)
+        buf["c"].append(o.center if o.seen else (np.nan, np.nan))
+        buf["b"].append(o.bbox if o.seen else (np.nan,) * 4)
+        buf["cmd"].append((v, w))
+        buf["straight"].append(straight)
+        if walker.unseen > 10 * fps:
+            world.place_robot(start_xy[0], start_xy[1], float(rng.uniform(-math.pi, math.pi)))
+            walker.unseen, resets = 0, resets + 1
+        world.set_command(v, w)
+        world.step(1.0 / fps)
+        if len(buf["frame"]) >= s.chunk_frames or i == n_new - 1:
+            save_chunk(root / f"walk_{k:03d}.npz", **pack_jpegs(buf["frame"], q),
+                       stamp_ns=np.array(buf["stamp"], np.int64),
+                       seen=np.array(buf["seen"], bool),
+                       det_center=np.array(buf["c"], np.float32),
+                       det_box=np.array(buf["b"], np.float32),
+                       cmd=np.array(buf["cmd"], np.float32),
+                       straight=np.array(buf["straight"], bool))
+            k += 1
+            for v_ in buf.values():
+                v_.clear()
+            if progress:
+                progress("walk", have + i + 1, s.walk_frames)
+    world.set_command(0.0, 0.0)
+    return {"walk_frames": int(s.walk_frames), "walk_new": n_new, "walk_resets": resets,
+            "walk_s": round(time.perf_counter() - t0, 1),
+            "walk_center_err_median_px": float(np.median(err)) if err else None,
+            "walk_seen_share": round(len(err) / max(n_new, 1), 3),
+            "walk_missed_fully_visible": int(missed),
+            "collisions": len(world.collisions)}

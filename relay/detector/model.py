@@ -1,0 +1,390 @@
+"""The per-camera robot detector: networks, checkpoints and inference.
+
+Three small CNNs, trained per camera from scratch (no downloaded weights):
+
+1. :class:`PositionNet`, CenterNet-style on the whole frame downscaled to ``in_w x in_h``
+   (default 160x120, a quarter of 640x480): a centre heatmap, a sub-cell offset and the box
+   extents around the centre, at ``stride`` 2 (one output cell = 8 full-resolution px).
+   It finds the robot; it is not precise.
+2. :class:`CropNet` as a refiner, on a ``crop x crop`` (64x64) full-resolution crop around
+   the coarse box, scale-normalised: the centre and box to about a pixel, and an
+   objectness logit that rejects false peaks.
+3. :class:`CropNet` as orientation estimator on the refined box crop: image heading as
+   ``n_bins`` (36) bin classification plus a per-bin residual, after Ruiz et al.,
+   "Fine-grained head pose estimation without keypoints" (HopeNet), with circular bins.
+
+Conventions: frames are BGR uint8 HxWx3 at the camera's resolution; pixels u right, v down,
+centres at integers; boxes (x0, y0, x1, y1) continuous px; heading atan2(dv, du) radians.
+A crop is a square of side ``S`` full-res px centred at (cu, cv); crop-normalised
+coordinates are ((u - cu) / S, (v - cv) / S), in [-0.5, 0.5] inside the crop.
+
+Checkpoints carry their config, camera id, data summary and metrics (nanoGPT style) and
+are written atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from relay.atomic import write_atomic
+
+CHECKPOINT_FORMAT = "robot-relay-detector"
+CHECKPOINT_VERSION = 1
+
+
+class DetectorError(RuntimeError):
+    """A checkpoint that cannot be used (missing, corrupt, incompatible) or bad input."""
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Architecture and inference settings; stored in every checkpoint."""
+
+    frame_w: int = 640  # px, camera resolution the detector expects
+    frame_h: int = 480
+    in_w: int = 160  # px, PositionNet input (frame downscaled)
+    in_h: int = 120
+    stride: int = 2  # PositionNet output stride, in input px
+    pos_channels: tuple[int, int, int] = (16, 32, 48)  # PositionNet widths per scale
+    crop: int = 64  # px, side of the CropNet input
+    crop_channels: tuple[int, int, int, int] = (16, 32, 48, 64)
+    n_bins: int = 36  # orientation bins over 360 deg
+    coarse_margin: float = 1.4  # refiner crop side = coarse_margin * box max side + pad
+    orient_margin: float = 1.25  # orientation crop side = orient_margin * max side + pad
+    crop_pad: float = 8.0  # px, added to crop sides (small boxes need context)
+    heat_threshold: float = 0.25  # PositionNet peak below this -> not seen
+    obj_threshold: float = 0.5  # refiner objectness below this -> not seen
+
+    def validate(self) -> None:
+        if self.frame_w % self.in_w or self.frame_h % self.in_h:
+            raise DetectorError(f"config: frame {self.frame_w}x{self.frame_h} must be a "
+                                f"multiple of the input {self.in_w}x{self.in_h}")
+        if self.in_w % (4 * self.stride) or self.in_h % (4 * self.stride):
+            raise DetectorError("config: input size must be a multiple of 4 * stride")
+        if self.crop % 16 or self.n_bins < 4:
+            raise DetectorError("config: crop must be a multiple of 16 and n_bins >= 4")
+
+    @property
+    def scale(self) -> float:
+        """Full-resolution px per PositionNet input px."""
+        return self.frame_w / self.in_w
+
+    @property
+    def cell(self) -> float:
+        """Full-resolution px per PositionNet output cell."""
+        return self.scale * self.stride
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DetectorConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise DetectorError(f"config: unknown fields {sorted(unknown)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        try:
+            cfg = cls(**kw)
+        except TypeError as e:
+            raise DetectorError(f"config: {e}") from None
+        cfg.validate()
+        return cfg
+
+
+def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, dilation, dilation, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class PositionNet(nn.Module):
+    """Frame (B, 3, in_h, in_w) -> (B, 7, in_h/stride, in_w/stride) at stride 2.
+
+    Channels: 0 heatmap logit of the robot centre; 1-2 offset (du, dv) of the centre from
+    the cell centre, in cells; 3-6 log(extent / cell) of the box left, top, right, bottom of
+    the centre (extent in full-res px).
+    """
+
+    def __init__(self, cfg: DetectorConfig):
+        super().__init__()
+        c1, c2, c3 = cfg.pos_channels
+        self.stem = nn.Sequential(_conv(3, c1, 2), _conv(c1, c1))        # H/2  (60x80)
+        self.down = nn.Sequential(_conv(c1, c2, 2), _conv(c2, c2))       # H/4  (30x40)
+        self.ctx = nn.Sequential(_conv(c2, c3, 2), _conv(c3, c3, 1, 2))  # H/8  (15x20)
+        self.up2 = _conv(c3 + c2, c2)                                    # H/4
+        self.up1 = _conv(c2 + c1, c1)                                    # H/2
+        self.head = nn.Conv2d(c1, 7, 1)
+        with torch.no_grad():  # CenterNet prior: start with a low heatmap everywhere
+            self.head.bias.zero_()
+            self.head.bias[0] = -4.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self.stem(x)
+        b = self.down(a)
+        c = self.ctx(b)
+        b = self.up2(torch.cat([b, F.interpolate(c, size=b.shape[-2:])], 1))
+        a = self.up1(torch.cat([a, F.interpolate(b, size=a.shape[-2:])], 1))
+        return self.head(a)
+
+
+class CropNet(nn.Module):
+    """Crop (B, 3, crop, crop) -> (B, n_out): four stride-2 stages, global pooling, linear."""
+
+    def __init__(self, cfg: DetectorConfig, n_out: int):
+        super().__init__()
+        c = cfg.crop_channels
+        self.body = nn.Sequential(
+            _conv(3, c[0], 2), _conv(c[0], c[0]),   # 32x32
+            _conv(c[0], c[1], 2), _conv(c[1], c[1]),  # 16x16
+            _conv(c[1], c[2], 2), _conv(c[2], c[2]),  # 8x8
+            _conv(c[2], c[3], 2))                     # 4x4
+        # Flatten the 4x4 map instead of pooling it away: position in the crop is the answer.
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c[3] * 16, 128), nn.ReLU(inplace=True),
+                                nn.Linear(128, n_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.body(x))
+
+
+REFINE_OUT = 7  # centre (2), box x0 y0 x1 y1 (4), all crop-normalised; objectness logit (1)
+
+
+class DetectorModel(nn.Module):
+    """The three networks of one camera's detector."""
+
+    def __init__(self, cfg: DetectorConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        self.position = PositionNet(cfg)
+        self.refiner = CropNet(cfg, REFINE_OUT)
+        self.orientation = CropNet(cfg, 2 * cfg.n_bins)  # bin logits, bin residuals
+
+
+# -- image preparation (shared by training and inference) -------------------------------
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """uint8 (..., H, W, 3) BGR -> float (..., 3, H, W) in [-0.5, 0.5]."""
+    t = torch.from_numpy(np.ascontiguousarray(images))
+    return t.movedim(-1, -3).float().div_(255.0).sub_(0.5)
+
+
+def downscale(frame: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """Full frame -> PositionNet input (INTER_AREA: averages, keeps thin parts visible)."""
+    return cv2.resize(frame, (cfg.in_w, cfg.in_h), interpolation=cv2.INTER_AREA)
+
+
+def crop_square(frame: np.ndarray, cu: float, cv_: float, side: float, out: int) -> np.ndarray:
+    """out x out crop of side ``side`` px centred at (cu, cv_), bilinear, edges replicated.
+
+    Crop pixel (i, j) centre samples full-res point (cu + (j + 0.5 - out/2) * side/out,
+    cv_ + (i + 0.5 - out/2) * side/out).
+    """
+    s = side / out
+    # Inverse of the docstring mapping: j = (u - cu) / s + out/2 - 0.5 (same for i, v).
+    m = np.array([[1 / s, 0, out / 2 - 0.5 - cu / s],
+                  [0, 1 / s, out / 2 - 0.5 - cv_ / s]], np.float64)
+    return cv2.warpAffine(frame, m, (out, out), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def crop_window(box: np.ndarray | tuple, margin: float, pad: float) -> tuple[float, float,
+                                                                            float]:
+    """(cu, cv, side) px of the square crop around a box (x0, y0, x1, y1)."""
+    x0, y0, x1, y1 = (float(b) for b in box)
+    side = margin * max(x1 - x0, y1 - y0) + pad
+    return (x0 + x1) / 2, (y0 + y1) / 2, side
+
+
+def bin_centres(n_bins: int) -> np.ndarray:
+    """Bin centre angles (rad) for bins of width 2 pi / n covering [-pi, pi)."""
+    w = 2 * math.pi / n_bins
+    return -math.pi + w * (np.arange(n_bins) + 0.5)
+
+
+def decode_heading(out: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """Orientation output (B, 2 n) -> heading (B,) rad: best bin centre + its residual.
+
+    The residual is in bin widths; the result is wrapped to [-pi, pi).
+    """
+    logits, resid = out[:, :n_bins], out[:, n_bins:]
+    k = logits.argmax(1)
+    w = 2 * math.pi / n_bins
+    centres = torch.as_tensor(bin_centres(n_bins), dtype=out.dtype)
+    a = centres[k] + resid.gather(1, k[:, None])[:, 0].clamp(-1, 1) * w
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def decode_position(out: torch.Tensor, cfg: DetectorConfig) -> tuple[float, np.ndarray,
+                                                                     np.ndarray]:
+    """PositionNet output (1, 7, h, w) -> (peak score, centre (u, v), box) in full-res px."""
+    heat = torch.sigmoid(out[0, 0])
+    idx = int(torch.argmax(heat))
+    _h, w = heat.shape
+    iy, ix = divmod(idx, w)
+    cell = cfg.cell
+    o = out[0, :, iy, ix].numpy()
+    # Output cell (ix, iy) covers input px [ix*stride, (ix+1)*stride); its centre in
+    # full-res px is (ix + 0.5) * cell - 0.5.
+    u = (ix + 0.5 + o[1]) * cell - 0.5
+    v = (iy + 0.5 + o[2]) * cell - 0.5
+    ext = np.exp(np.clip(o[3:7], -3, 4)) * cell
+    box = np.array([u - ext[0], v - ext[1], u + ext[2], v + ext[3]])
+    return float(heat[iy, ix]), np.array([u, v]), box
+
+
+# -- inference ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DetectorOutput:
+    """The robot in one frame (full-res px, radians), or seen=False."""
+
+    seen: bool
+    bbox: tuple[float, float, float, float] | None = None
+    center: tuple[float, float] | None = None
+    heading: float | None = None
+    score: float = 0.0  # in [0, 1]: heatmap peak times objectness
+    extra: dict[str, float] = field(default_factory=dict, compare=False)
+
+
+class Detector:
+    """One camera's detector: BGR frame -> :class:`DetectorOutput` in full-res pixels."""
+
+    def __init__(self, model: DetectorModel, camera_id: str = "", version: str = ""):
+        self.model = model.eval()
+        self.cfg = model.cfg
+        self.camera_id = camera_id
+        self.version = version
+
+    @classmethod
+    def load(cls, path: str | Path) -> Detector:
+        ck = load_checkpoint(path)
+        return cls(ck.model, ck.camera_id, ck.version)
+
+    @torch.inference_mode()
+    def detect(self, frame: np.ndarray, with_heading: bool = True) -> DetectorOutput:
+        cfg = self.cfg
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise DetectorError(f"frame: expected uint8 HxWx3 BGR, got {frame.dtype} "
+                                f"{frame.shape}")
+        if frame.shape[:2] != (cfg.frame_h, cfg.frame_w):
+            raise DetectorError(f"frame: {frame.shape[1]}x{frame.shape[0]} but the detector "
+                                f"was trained for {cfg.frame_w}x{cfg.frame_h}")
+        x = to_tensor(downscale(frame, cfg))[None]
+        peak, _c0, box0 = decode_position(self.model.position(x), cfg)
+        if peak < cfg.heat_threshold:
+            return DetectorOutput(False, score=peak, extra={"peak": peak})
+        cu, cv_, side = crop_window(box0, cfg.coarse_margin, cfg.crop_pad)
+        crop = crop_square(frame, cu, cv_, side, cfg.crop)
+        r = self.model.refiner(to_tensor(crop)[None])[0].numpy()
+        obj = 1.0 / (1.0 + math.exp(-float(r[6])))
+        score = peak * obj
+        if obj < cfg.obj_threshold:
+            return DetectorOutput(False, score=score, extra={"peak": peak, "obj": obj})
+        center = (cu + r[0] * side, cv_ + r[1] * side)
+        x0, y0, x1, y1 = (cu + r[2] * side, cv_ + r[3] * side, cu + r[4] * side,
+                          cv_ + r[5] * side)
+        bbox = (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
+        heading = None
+        if with_heading:
+            ou, ov, oside = crop_window(bbox, cfg.orient_margin, cfg.crop_pad)
+            ocrop = crop_square(frame, ou, ov, oside, cfg.crop)
+            heading = float(decode_heading(self.model.orientation(to_tensor(ocrop)[None]),
+                                           cfg.n_bins)[0])
+        return DetectorOutput(True, tuple(float(b) for b in bbox),
+                              (float(center[0]), float(center[1])), heading,
+                              float(min(max(score, 0.0), 1.0)), {"peak": peak, "obj": obj})
+
+    def detection(self, frame: np.ndarray, cam: str, seq: int, stamp_ns: int) -> Any:
+        """:class:`relay.messages.Detection` for one frame (seen or not), stamped as given."""
+        from relay.messages import Detection
+
+        o = self.detect(frame)
+        return Detection(cam=cam, seq=seq, stamp_ns=stamp_ns, seen=o.seen, bbox=o.bbox,
+                         center=o.center, heading=o.heading, score=o.score,
+                         width=self.cfg.frame_w, height=self.cfg.frame_h,
+                         detector=self.version)
+
+
+# -- checkpoints ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Checkpoint:
+    model: DetectorModel
+    config: DetectorConfig
+    camera_id: str
+    data_summary: dict[str, Any]
+    metrics: dict[str, Any]
+    version: str  # "<camera>-<short hash of the weights>", reported in Detection.detector
+
+
+def _weights_hash(state: dict[str, torch.Tensor]) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:10]
+
+
+def save_checkpoint(path: str | Path, model: DetectorModel, config: DetectorConfig,
+                    camera_id: str, data_summary: dict[str, Any],
+                    metrics: dict[str, Any]) -> Path:
+    """Write a checkpoint atomically (temp file in the same directory, fsync, os.replace).
+
+    data_summary and metrics must be JSON-like (str, numbers, lists, dicts).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    blob = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "config": config.to_dict(), "camera_id": str(camera_id),
+            "data_summary": data_summary, "metrics": metrics, "state_dict": state}
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    write_atomic(path, buf.getvalue())
+    return path
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Read a checkpoint; DetectorError naming the file for missing, corrupt or incompatible."""
+    path = Path(path)
+    if not path.is_file():
+        raise DetectorError(f"{path}: no checkpoint file")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for truncated/garbage files
+        raise DetectorError(f"{path}: corrupt checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise DetectorError(f"{path}: not a robot-relay detector checkpoint")
+    if blob.get("version") != CHECKPOINT_VERSION:
+        raise DetectorError(f"{path}: checkpoint version {blob.get('version')!r}, this code "
+                            f"reads {CHECKPOINT_VERSION}")
+    for k in ("config", "camera_id", "data_summary", "metrics", "state_dict"):
+        if k not in blob:
+            raise DetectorError(f"{path}: checkpoint lacks {k!r}")
+    try:
+        cfg = DetectorConfig.from_dict(dict(blob["config"]))
+    except DetectorError as e:
+        raise DetectorError(f"{path}: {e}") from None
+    model = DetectorModel(cfg)
+    try:
+        model.load_state_dict(blob["state_dict"], strict=True)
+    except (RuntimeError, KeyError, TypeError) as e:
+        raise DetectorError(f"{path}: weights do not fit the config ({e})") from None
+    model.eval()
+    cam = str(blob["camera_id"])
+    return Checkpoint(model, cfg, cam, blob["data_summary"], blob["metrics"],
+                      f"{cam}-{_weights_hash(blob['state_dict'])}")

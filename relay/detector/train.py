@@ -1,0 +1,550 @@
+"""Training loops for the position detector, refiner and orientation estimator, and the
+whole simulated install of one camera (:func:`install_camera`).
+
+Each loop: fixed seeds, on-the-fly augmentation (brightness/contrast, Gaussian noise,
+small shifts and scales, horizontal flips with labels flipped), a held-out split made of
+contiguous frames (the last ``val_fraction`` of every chunk: neighbouring frames are near
+copies, so a random split would leak), evaluation every ``eval_every`` steps, early
+stopping after ``patience`` evaluations without improvement (the best weights are kept),
+and a time budget. Progress goes to a callback ``(stage, step, total, info)``; the default
+prints one line per evaluation.
+
+The PositionNet is fully convolutional, so it is trained on ``patch`` x ``patch`` patches
+of the downscaled frame (a third of the pixels of a whole frame per sample) and applied to
+whole frames.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from relay.detector.collect import (
+    CollectSettings,
+    collect_negatives,
+    collect_spins,
+    collect_walk,
+    load_kind,
+    unpack_jpegs,
+)
+from relay.detector.labels import headings_from_track, wrap_angle
+from relay.detector.model import (
+    REFINE_OUT,
+    Detector,
+    DetectorConfig,
+    DetectorModel,
+    bin_centres,
+    crop_square,
+    crop_window,
+    decode_heading,
+    downscale,
+    save_checkpoint,
+    to_tensor,
+)
+
+Callback = Callable[[str, int, int, dict[str, float]], None]
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    seed: int = 0
+    batch: int = 32
+    lr: float = 2e-3  # AdamW peak, after linear warm-up, cosine decay to 5 %
+    warmup_steps: int = 50
+    weight_decay: float = 1e-4
+    max_steps: int = 1500
+    max_seconds: float = 45.0  # s of wall time per model
+    eval_every: int = 100  # steps
+    patience: int = 4  # evaluations without improvement before stopping
+    val_fraction: float = 0.15
+    patch: int = 80  # px of the downscaled frame per PositionNet training sample
+    neg_share: float = 0.3  # share of position/refiner samples without the robot
+    threads: int = 1
+
+
+def print_progress(stage: str, step: int, total: int, info: dict[str, float]) -> None:
+    txt = " ".join(f"{k}={v:.4g}" for k, v in info.items())
+    print(f"[{stage}] step {step}/{total} {txt}", flush=True)
+
+
+# -- augmentation ---------------------------------------------------------------------------
+
+def photometric(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """uint8 (B, H, W, 3) -> float32 in [0, 255]: per-sample contrast, brightness, colour
+    gain and Gaussian noise (sensor noise and exposure flicker of other days)."""
+    b = x.shape[0]
+    y = x.astype(np.float32)
+    mean = y.mean(axis=(1, 2, 3), keepdims=True)
+    contrast = rng.uniform(0.75, 1.3, (b, 1, 1, 1)).astype(np.float32)
+    bright = rng.uniform(-25, 25, (b, 1, 1, 1)).astype(np.float32)
+    gain = rng.uniform(0.92, 1.08, (b, 1, 1, 3)).astype(np.float32)
+    y = (y - mean) * contrast + mean + bright
+    y *= gain
+    y += rng.normal(0, 1, y.shape).astype(np.float32) * rng.uniform(0, 5, (b, 1, 1, 1)
+                                                                    ).astype(np.float32)
+    return np.clip(y, 0, 255)
+
+
+def _to_input(y: np.ndarray) -> torch.Tensor:
+    """float (B, H, W, 3) in [0, 255] -> network input (B, 3, H, W) in [-0.5, 0.5]."""
+    return torch.from_numpy(y).permute(0, 3, 1, 2).div_(255.0).sub_(0.5).contiguous()
+
+
+# -- datasets ---------------------------------------------------------------------------------
+
+@dataclass
+class PositionData:
+    """Full-res frames with robot labels (centres/boxes NaN for negatives)."""
+
+    frames: list[np.ndarray]
+    centers: np.ndarray  # (N, 2) px
+    boxes: np.ndarray  # (N, 4) px
+    val: np.ndarray  # (N,) bool held-out
+
+
+@dataclass
+class OrientData:
+    frames: list[np.ndarray]
+    boxes: np.ndarray  # (N, 4) detected boxes, px
+    heading: np.ndarray  # (N,) rad labels from motion
+    val: np.ndarray
+
+
+def _split(n: int, frac: float) -> np.ndarray:
+    v = np.zeros(n, bool)
+    k = round(n * frac)
+    if k and n - k >= 1:
+        v[n - k:] = True
+    return v
+
+
+def position_data(root: Path, val_fraction: float) -> PositionData:
+    """Spin and negative chunks of one camera as one labelled set."""
+    frames, centers, boxes, val = [], [], [], []
+    for ch in load_kind(root, "spins"):
+        f = unpack_jpegs(ch)
+        frames += f
+        centers.append(ch["centers"])
+        boxes.append(ch["boxes"])
+        val.append(_split(len(f), val_fraction))
+    for ch in load_kind(root, "negatives"):
+        f = unpack_jpegs(ch)
+        frames += f
+        centers.append(np.full((len(f), 2), np.nan, np.float32))
+        boxes.append(np.full((len(f), 4), np.nan, np.float32))
+        val.append(_split(len(f), val_fraction))
+    if not frames:
+        raise RuntimeError(f"{root}: no spin or negative chunks")
+    return PositionData(frames, np.concatenate(centers).astype(np.float64),
+                        np.concatenate(boxes).astype(np.float64), np.concatenate(val))
+
+
+def orient_data(root: Path, val_fraction: float, **label_kw: Any) -> OrientData:
+    """Walk chunks with heading labels from motion (frames without a label dropped)."""
+    frames, boxes, heading, val = [], [], [], []
+    for ch in load_kind(root, "walk"):
+        h = headings_from_track(ch["det_center"], ch["stamp_ns"], ch["straight"], **label_kw)
+        keep = np.nonzero(np.isfinite(h))[0]
+        if not keep.size:
+            continue
+        f = unpack_jpegs(ch)
+        frames += [f[i] for i in keep]
+        boxes.append(ch["det_box"][keep])
+        heading.append(h[keep])
+        val.append(_split(len(keep), val_fraction))  # last labelled frames of the chunk
+    if not frames:
+        raise RuntimeError(f"{root}: no heading labels in the walk chunks")
+    return OrientData(frames, np.concatenate(boxes).astype(np.float64),
+                      np.concatenate(heading), np.concatenate(val))
+
+
+# -- loss helpers -------------------------------------------------------------------------------
+
+def focal_loss(logit: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """CenterNet penalty-reduced focal loss, normalised by the number of robots (>= 1)."""
+    p = torch.sigmoid(logit).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1).float()
+    pos_l = -torch.log(p) * (1 - p) ** 2 * pos
+    neg_l = -torch.log(1 - p) * p ** 2 * (1 - target) ** 4 * (1 - pos)
+    return (pos_l.sum() + neg_l.sum()) / pos.sum().clamp(min=1.0)
+
+
+class _Loop:
+    """Steps, evaluation, early stopping and time budget for one model."""
+
+    def __init__(self, name: str, params: Any, s: TrainSettings, cb: Callback | None):
+        self.name, self.s, self.cb = name, s, cb or print_progress
+        self.opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay)
+        self.t0 = time.perf_counter()
+
+    def run(self, module: torch.nn.Module, step_fn: Callable[[int], torch.Tensor],
+            eval_fn: Callable[[], dict[str, float]], key: str) -> dict[str, float]:
+        s = self.s
+        best, best_state, bad, info = math.inf, None, 0, {}
+        step = 0
+        for step in range(1, s.max_steps + 1):
+            frac = min(1.0, max(step / s.max_steps,
+                                (time.perf_counter() - self.t0) / s.max_seconds))
+            for g in self.opt.param_groups:
+                g["lr"] = s.lr * min(1.0, step / s.warmup_steps) * (
+                    0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+            module.train()
+            loss = step_fn(step)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            last = frac >= 1.0 or step == s.max_steps
+            if step % s.eval_every == 0 or last:
+                module.eval()
+                with torch.no_grad():
+                    info = eval_fn()
+                info = {"loss": float(loss.detach()), **info}
+                self.cb(self.name, step, s.max_steps, info)
+                if info[key] < best - 1e-6:
+                    best, bad = info[key], 0
+                    best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+                else:
+                    bad += 1
+                if bad >= s.patience or last:
+                    break
+        if best_state is not None:
+            module.load_state_dict(best_state)
+        return {f"{self.name}_best_{key}": best, f"{self.name}_steps": step,
+                f"{self.name}_s": round(time.perf_counter() - self.t0, 1)}
+
+
+# -- position net ---------------------------------------------------------------------------------
+
+def _position_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig, patch: int,
+                    rng: np.random.Generator, small: list[np.ndarray], augment: bool
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Patches of downscaled frames with heatmap / regression targets at stride cells."""
+    sc, st = cfg.scale, cfg.stride
+    g = patch // st
+    imgs = np.empty((len(idx), patch, patch, 3), np.uint8)
+    heat = np.zeros((len(idx), g, g), np.float32)
+    reg = np.zeros((len(idx), 6, g, g), np.float32)
+    mask = np.zeros((len(idx), g, g), np.float32)
+    yy, xx = np.mgrid[0:g, 0:g]
+    for b, i in enumerate(idx):
+        img = small[i]
+        c = (data.centers[i] + 0.5) / sc - 0.5  # full-res px -> input px (pixel centres)
+        has = bool(np.isfinite(c).all())
+        zoom = rng.uniform(0.85, 1.2) if augment else 1.0
+        if has and rng.random() > 0.15:
+            # Put the robot somewhere in the patch, away from its rim.
+            pos = rng.uniform(0.2 * patch, 0.8 * patch, 2) if augment else np.full(2, patch / 2)
+        else:
+            pos = None
+        if pos is not None:
+            tx, ty = pos[0] - zoom * c[0], pos[1] - zoom * c[1]
+        else:
+            tx = -rng.uniform(0, img.shape[1] * zoom - patch)
+            ty = -rng.uniform(0, img.shape[0] * zoom - patch)
+        flip = augment and rng.random() < 0.5
+        m = np.array([[zoom, 0, tx], [0, zoom, ty]])
+        out = cv2.warpAffine(img, m, (patch, patch), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        if flip:
+            out = out[:, ::-1]
+        imgs[b] = out
+        if not has:
+            continue
+        u, v = m @ np.array([c[0], c[1], 1.0])
+        box = data.boxes[i]
+        ext = np.array([data.centers[i][0] - box[0], data.centers[i][1] - box[1],
+                        box[2] - data.centers[i][0], box[3] - data.centers[i][1]]) * zoom
+        if flip:
+            u = patch - 1 - u
+            ext = ext[[2, 1, 0, 3]]
+        # Output cell (ix, iy) centre in input px is (ix + 0.5) * st - 0.5.
+        fu, fv = (u + 0.5) / st - 0.5, (v + 0.5) / st - 0.5
+        if not (0 <= fu < g - 0.5 and 0 <= fv < g - 0.5):
+            continue
+        sig = max(0.7, 0.12 * max(ext[1] + ext[3], ext[0] + ext[2]) / (sc * st))
+        heat[b] = np.exp(-((xx - fu) ** 2 + (yy - fv) ** 2) / (2 * sig ** 2))
+        ix, iy = round(fu), round(fv)
+        heat[b, iy, ix] = 1.0
+        cell = cfg.cell
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                jx, jy = ix + dx, iy + dy
+                if 0 <= jx < g and 0 <= jy < g:
+                    reg[b, 0, jy, jx] = fu - jx
+                    reg[b, 1, jy, jx] = fv - jy
+                    reg[b, 2:, jy, jx] = np.log(np.maximum(ext, 0.5) / cell)
+                    mask[b, jy, jx] = 1.0 if (dx, dy) == (0, 0) else 0.3
+    x = photometric(imgs, rng) if augment else imgs.astype(np.float32)
+    return _to_input(x), torch.from_numpy(heat), torch.from_numpy(reg), torch.from_numpy(mask)
+
+
+def _position_loss(out: torch.Tensor, heat: torch.Tensor, reg: torch.Tensor,
+                   mask: torch.Tensor) -> torch.Tensor:
+    lh = focal_loss(out[:, 0], heat)
+    m = mask[:, None]
+    n = mask.sum().clamp(min=1.0)
+    lo = (F.smooth_l1_loss(out[:, 1:3], reg[:, :2], reduction="none", beta=0.1) * m).sum() / n
+    le = (F.smooth_l1_loss(out[:, 3:7], reg[:, 2:], reduction="none", beta=0.1) * m).sum() / n
+    return lh + lo + 0.5 * le
+
+
+def train_position(model: DetectorModel, data: PositionData, s: TrainSettings,
+                   cb: Callback | None = None) -> dict[str, float]:
+    """Train model.position on spin + negative frames; metrics on held-out frames."""
+    cfg = model.cfg
+    rng = np.random.default_rng([s.seed, 21])
+    torch.manual_seed(s.seed)
+    small = [downscale(f, cfg) for f in data.frames]
+    pos = np.nonzero(~data.val & np.isfinite(data.centers[:, 0]))[0]
+    neg = np.nonzero(~data.val & ~np.isfinite(data.centers[:, 0]))[0]
+    val = np.nonzero(data.val)[0]
+
+    def step_fn(_step: int) -> torch.Tensor:
+        nn_ = round(s.batch * s.neg_share) if neg.size else 0
+        idx = np.r_[rng.choice(pos, s.batch - nn_), rng.choice(neg, nn_) if nn_ else []]
+        x, h, r, m = _position_batch(data, idx.astype(int), cfg, s.patch, rng, small, True)
+        return _position_loss(model.position(x), h, r, m)
+
+    def eval_fn() -> dict[str, float]:
+        return evaluate_position(model, data, val, small)
+
+    return _Loop("position", model.position.parameters(), s, cb).run(
+        model.position, step_fn, eval_fn, "val_score")
+
+
+def evaluate_position(model: DetectorModel, data: PositionData, idx: np.ndarray,
+                      small: list[np.ndarray] | None = None) -> dict[str, float]:
+    """Coarse (PositionNet only) held-out metrics: centre error (px), miss / false rates."""
+    from relay.detector.model import decode_position
+
+    cfg = model.cfg
+    errs, miss, false, npos, nneg = [], 0, 0, 0, 0
+    for i in idx:
+        img = small[i] if small is not None else downscale(data.frames[i], cfg)
+        peak, c, _ = decode_position(model.position(to_tensor(img)[None]), cfg)
+        if np.isfinite(data.centers[i, 0]):
+            npos += 1
+            if peak < cfg.heat_threshold:
+                miss += 1
+            else:
+                errs.append(float(np.linalg.norm(c - data.centers[i])))
+        else:
+            nneg += 1
+            false += peak >= cfg.heat_threshold
+    med = float(np.median(errs)) if errs else math.inf
+    miss_r = miss / max(npos, 1)
+    false_r = false / max(nneg, 1)
+    # One number for early stopping: px error plus heavy penalties for misses / falses.
+    return {"val_center_px": med, "val_miss": miss_r, "val_false": false_r,
+            "val_score": min(med, 50.0) + 100 * miss_r + 100 * false_r}
+
+
+# -- refiner ---------------------------------------------------------------------------------------
+
+def _refiner_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig,
+                   rng: np.random.Generator, augment: bool, jitter: float = 0.12
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Crops around (jittered) boxes: targets centre + box (crop-normalised), objectness."""
+    n = cfg.crop
+    imgs = np.empty((len(idx), n, n, 3), np.uint8)
+    tgt = np.zeros((len(idx), 6), np.float32)
+    obj = np.zeros(len(idx), np.float32)
+    ref_boxes = data.boxes[np.isfinite(data.boxes[:, 0])]
+    for b, i in enumerate(idx):
+        f = data.frames[i]
+        box = data.boxes[i]
+        has = bool(np.isfinite(box[0]))
+        far = has and augment and rng.random() < 0.15
+        if has and not far:
+            cu, cv_, side = crop_window(box, cfg.coarse_margin, cfg.crop_pad)
+            if augment:
+                cu += rng.normal(0, jitter) * side
+                cv_ += rng.normal(0, jitter) * side
+                side *= math.exp(rng.normal(0, jitter))
+        else:
+            rb = ref_boxes[rng.integers(len(ref_boxes))] if len(ref_boxes) else \
+                np.array([0, 0, 30.0, 50.0])
+            _, _, side = crop_window(rb, cfg.coarse_margin, cfg.crop_pad)
+            side *= math.exp(rng.normal(0, 0.2))
+            for _ in range(20):
+                cu, cv_ = rng.uniform(0, f.shape[1]), rng.uniform(0, f.shape[0])
+                if not has or np.hypot(cu - data.centers[i, 0], cv_ - data.centers[i, 1]) > side:
+                    break
+        crop = crop_square(f, cu, cv_, side, n)
+        flip = augment and rng.random() < 0.5
+        if flip:
+            crop = crop[:, ::-1]
+        imgs[b] = crop
+        if has and not far:
+            c = (data.centers[i] - (cu, cv_)) / side
+            bx = (box - (cu, cv_, cu, cv_)) / side
+            if flip:
+                c[0] = -c[0]
+                bx = np.array([-bx[2], bx[1], -bx[0], bx[3]])
+            tgt[b] = np.r_[c, bx]
+            # Objectness: the robot centre is well inside the crop.
+            obj[b] = float(np.abs(c).max() < 0.3)
+    x = photometric(imgs, rng) if augment else imgs.astype(np.float32)
+    return _to_input(x), torch.from_numpy(tgt), torch.from_numpy(obj)
+
+
+def _refiner_loss(out: torch.Tensor, tgt: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+    m = obj[:, None]
+    n = obj.sum().clamp(min=1.0)
+    lc = (F.smooth_l1_loss(out[:, :2], tgt[:, :2], reduction="none", beta=0.01) * m).sum() / n
+    lb = (F.smooth_l1_loss(out[:, 2:6], tgt[:, 2:], reduction="none", beta=0.01) * m).sum() / n
+    lo = F.binary_cross_entropy_with_logits(out[:, 6], obj)
+    return 20 * lc + 5 * lb + lo
+
+
+def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
+                  cb: Callback | None = None) -> dict[str, float]:
+    """Train model.refiner on crops from spin and negative frames."""
+    cfg = model.cfg
+    rng = np.random.default_rng([s.seed, 31])
+    torch.manual_seed(s.seed + 1)
+    tr = np.nonzero(~data.val)[0]
+    vrng = np.random.default_rng([s.seed, 32])
+    val = np.nonzero(data.val)[0]
+    # A fixed, jittered validation batch (same crops at every evaluation).
+    vx, vt, vo = _refiner_batch(data, val, cfg, vrng, augment=True, jitter=0.08)
+
+    def step_fn(_step: int) -> torch.Tensor:
+        x, t, o = _refiner_batch(data, rng.choice(tr, s.batch), cfg, rng, True)
+        return _refiner_loss(model.refiner(x), t, o)
+
+    def eval_fn() -> dict[str, float]:
+        out = model.refiner(vx)
+        sides = _sides(data, val, cfg)
+        pos = vo > 0.5
+        err = (out[:, :2] - vt[:, :2]).norm(dim=1).numpy() * sides
+        p = torch.sigmoid(out[:, 6]) >= cfg.obj_threshold
+        med = float(np.median(err[pos.numpy()])) if pos.any() else math.inf
+        wrong = float((p != pos).float().mean())
+        return {"val_center_px": med, "val_obj_wrong": wrong, "val_score": med + 20 * wrong}
+
+    return _Loop("refiner", model.refiner.parameters(), s, cb).run(
+        model.refiner, step_fn, eval_fn, "val_score")
+
+
+def _sides(data: PositionData, idx: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    out = np.ones(len(idx))
+    for k, i in enumerate(idx):
+        if np.isfinite(data.boxes[i, 0]):
+            out[k] = crop_window(data.boxes[i], cfg.coarse_margin, cfg.crop_pad)[2]
+    return out
+
+
+# -- orientation -------------------------------------------------------------------------------
+
+def _orient_batch(data: OrientData, idx: np.ndarray, cfg: DetectorConfig,
+                  rng: np.random.Generator, augment: bool
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    n = cfg.crop
+    imgs = np.empty((len(idx), n, n, 3), np.uint8)
+    ang = np.empty(len(idx), np.float64)
+    for b, i in enumerate(idx):
+        cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
+        a = data.heading[i]
+        if augment:
+            cu += rng.normal(0, 0.04) * side
+            cv_ += rng.normal(0, 0.04) * side
+            side *= math.exp(rng.normal(0, 0.06))
+        crop = crop_square(data.frames[i], cu, cv_, side, n)
+        if augment and rng.random() < 0.5:
+            crop = crop[:, ::-1]  # mirror: (du, dv) -> (-du, dv)
+            a = math.pi - a
+        imgs[b] = crop
+        ang[b] = wrap_angle(a)
+    x = photometric(imgs, rng) if augment else imgs.astype(np.float32)
+    return _to_input(x), torch.from_numpy(ang)
+
+
+def _orient_loss(out: torch.Tensor, ang: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """Soft-label cross entropy over circular bins + L1 on the true bin's residual."""
+    w = 2 * math.pi / n_bins
+    centres = torch.as_tensor(bin_centres(n_bins))
+    d = torch.remainder(ang[:, None] - centres[None] + math.pi, 2 * math.pi) - math.pi
+    soft = torch.softmax(-(d / w) ** 2 / (2 * 0.6 ** 2), 1).float()
+    ce = -(soft * F.log_softmax(out[:, :n_bins], 1)).sum(1).mean()
+    k = d.abs().argmin(1)
+    res = out[:, n_bins:].gather(1, k[:, None])[:, 0]
+    return ce + 2 * F.smooth_l1_loss(res, (d.gather(1, k[:, None])[:, 0] / w).float(),
+                                     beta=0.05)
+
+
+def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
+                      cb: Callback | None = None) -> dict[str, float]:
+    """Train model.orientation on walk crops with heading-from-motion labels."""
+    cfg = model.cfg
+    rng = np.random.default_rng([s.seed, 41])
+    torch.manual_seed(s.seed + 2)
+    tr = np.nonzero(~data.val)[0]
+    val = np.nonzero(data.val)[0]
+    if not tr.size or not val.size:
+        raise RuntimeError("orientation: need training and held-out labelled frames")
+    vx, va = _orient_batch(data, val, cfg, rng, augment=False)
+
+    def step_fn(_step: int) -> torch.Tensor:
+        x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True)
+        return _orient_loss(model.orientation(x), a, cfg.n_bins)
+
+    def eval_fn() -> dict[str, float]:
+        pred = decode_heading(model.orientation(vx), cfg.n_bins).double()
+        e = np.degrees(np.abs(wrap_angle((pred - va).numpy())))
+        return {"val_heading_med_deg": float(np.median(e)),
+                "val_heading_p95_deg": float(np.percentile(e, 95)),
+                "val_score": float(np.median(e) + 0.2 * np.percentile(e, 95))}
+
+    return _Loop("orientation", model.orientation.parameters(), s, cb).run(
+        model.orientation, step_fn, eval_fn, "val_score")
+
+
+# -- whole install ---------------------------------------------------------------------------------
+
+def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
+                   collect: CollectSettings | None = None, train: TrainSettings | None = None,
+                   cfg: DetectorConfig | None = None, cb: Callback | None = None,
+                   log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Spins, negatives, position + refiner training, walks, orientation training and the
+    checkpoint, for one camera. Returns the summary (also stored in the checkpoint)."""
+    collect = collect or CollectSettings()
+    train = train or TrainSettings()
+    torch.set_num_threads(train.threads)
+    spec = world.scenario.camera(cam)
+    cfg = cfg or DetectorConfig(frame_w=spec.width, frame_h=spec.height_px)
+    root = Path(root)
+    t0 = time.perf_counter()
+    summary: dict[str, Any] = {"camera": cam}
+    summary.update(collect_spins(world, cam, root, collect))
+    summary.update(collect_negatives(world, cam, root, collect))
+    summary["collect_spins_s"] = round(time.perf_counter() - t0, 1)
+    log(f"camera {cam}: spins + negatives in {summary['collect_spins_s']} s")
+    model = DetectorModel(cfg)
+    pdata = position_data(root, train.val_fraction)
+    metrics: dict[str, Any] = {}
+    metrics.update(train_position(model, pdata, train, cb))
+    metrics.update(train_refiner(model, pdata, train, cb))
+    del pdata
+    det = Detector(model, cam)
+    summary.update(collect_walk(world, cam, root, det, collect))
+    log(f"camera {cam}: walk of {collect.walk_frames} frames in {summary['walk_s']} s")
+    odata = orient_data(root, train.val_fraction)
+    summary["heading_labels"] = len(odata.heading)
+    metrics.update(train_orientation(model, odata, train, cb))
+    summary["install_s"] = round(time.perf_counter() - t0, 1)
+    save_checkpoint(checkpoint, model, cfg, cam, summary, metrics)
+    return {**summary, **metrics}
+
+
+__all__ = ["REFINE_OUT", "TrainSettings", "install_camera", "orient_data", "position_data",
+           "train_orientation", "train_position", "train_refiner"]

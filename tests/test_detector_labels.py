@@ -1,0 +1,138 @@
+"""Spin label interpolation, label-file validation and heading-from-motion labelling."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from relay.detector.labels import (
+    LabelError,
+    headings_from_track,
+    interpolate_boxes,
+    label_document,
+    load_labels,
+    parse_labels,
+)
+
+
+def test_interpolate_boxes_endpoints_and_midpoint() -> None:
+    b = interpolate_boxes((10, 20, 30, 60), (14, 18, 40, 62), 5)
+    assert b.shape == (5, 4)
+    np.testing.assert_allclose(b[0], [10, 20, 30, 60])
+    np.testing.assert_allclose(b[-1], [14, 18, 40, 62])
+    np.testing.assert_allclose(b[2], [12, 19, 35, 61])
+    assert np.all(np.diff(b[:, 2]) > 0)  # monotonic in between
+    np.testing.assert_allclose(interpolate_boxes((1, 2, 3, 4), (5, 6, 7, 8), 1), [[1, 2, 3, 4]])
+    with pytest.raises(LabelError, match="n_frames"):
+        interpolate_boxes((1, 2, 3, 4), (1, 2, 3, 4), 0)
+
+
+def _doc() -> dict:
+    return {"version": 1, "camera": "7", "width": 640, "height": 480,
+            "spins": [{"frames": ["a.jpg", "b.jpg", "c.jpg"], "first_box": [10, 20, 40, 80],
+                       "last_box": [12, 20, 42, 80]}],
+            "negatives": [0, 1]}
+
+
+def test_label_file_round_trip(tmp_path) -> None:
+    p = tmp_path / "labels.json"
+    p.write_text(json.dumps(_doc()))
+    lf = load_labels(p)
+    assert lf.camera == "7" and lf.root == tmp_path and lf.negatives == (0, 1)
+    spin = lf.spins[0]
+    np.testing.assert_allclose(spin.boxes()[1], [11, 20, 41, 80])
+    np.testing.assert_allclose(spin.centers()[0], [25, 50])  # box centre by default
+    doc = label_document("7", 640, 480, [{"frames": [3, 4], "first_box": [1, 1, 5, 5],
+                                         "last_box": [1, 1, 5, 5], "first_center": [3, 4],
+                                         "last_center": [3, 4]}])
+    assert parse_labels(doc).spins[0].first_center == (3.0, 4.0)
+
+
+@pytest.mark.parametrize(("edit", "match"), [
+    (lambda d: d.pop("camera"), r"^camera: missing"),
+    (lambda d: d.update(version=2), r"^version: unsupported"),
+    (lambda d: d.update(width=0), r"^width: must be an integer"),
+    (lambda d: d.update(extra=1), r"^extra: unknown field"),
+    (lambda d: d.update(spins=[]), r"^spins: must be a non-empty list"),
+    (lambda d: d["spins"][0].update(first_box=[40, 20, 10, 80]), r"^spins\[0\]\.first_box: needs"),
+    (lambda d: d["spins"][0].update(last_box=[1, 2, 3]), r"^spins\[0\]\.last_box: must be"),
+    (lambda d: d["spins"][0].update(last_box=[0, 0, 700, 80]), r"spins\[0\]\.last_box: outside"),
+    (lambda d: d["spins"][0].update(frames=["a.jpg"]), r"^spins\[0\]\.frames: must be a list"),
+    (lambda d: d["spins"][0].update(frames=["a", -1]), r"^spins\[0\]\.frames\[1\]"),
+    (lambda d: d["spins"][0].update(first_center=[3, 4]), r"both first_center and last_center"),
+    (lambda d: d["spins"][0].pop("last_box"), r"^spins\[0\]\.last_box: missing"),
+    (lambda d: d["spins"][0].update(first_box=[1, 2, "x", 4]), r"first_box\[2\]: must be a"),
+])
+def test_label_validation_names_the_field(edit, match) -> None:
+    d = _doc()
+    edit(d)
+    with pytest.raises(LabelError, match=match):
+        parse_labels(d)
+
+
+def test_label_file_errors_name_the_file(tmp_path) -> None:
+    with pytest.raises(LabelError, match="no such label file"):
+        load_labels(tmp_path / "nope.json")
+    p = tmp_path / "bad.json"
+    p.write_text("{not json")
+    with pytest.raises(LabelError, match=r"bad\.json: not a readable JSON"):
+        load_labels(p)
+    d = _doc()
+    d["spins"][0]["first_box"] = [5, 5, 1, 1]
+    p.write_text(json.dumps(d))
+    with pytest.raises(LabelError, match=r"bad.json: spins\[0\]\.first_box"):
+        load_labels(p)
+
+
+def _track(rng: np.random.Generator, noise: float):
+    """Straight at 30 deg (2 px/frame), turn in place 10 frames, straight at -100 deg."""
+    pts, straight, true = [], [], []
+    p = np.array([100.0, 100.0])
+    for a, n, st in ((math.radians(30), 40, True), (0.0, 10, False),
+                     (math.radians(-100), 40, True)):
+        for _ in range(n):
+            if st:
+                p = p + 2.0 * np.array([math.cos(a), math.sin(a)])
+            pts.append(p.copy())
+            straight.append(st)
+            true.append(a if st else np.nan)
+    c = np.array(pts) + rng.normal(0, noise, (len(pts), 2))
+    stamps = np.arange(len(pts)) * 100_000_000  # 10 fps in ns
+    return c, stamps, np.array(straight), np.array(true)
+
+
+def test_heading_from_motion_on_straight_and_turning_track() -> None:
+    rng = np.random.default_rng(0)
+    c, t, s, true = _track(rng, noise=0.5)
+    h = headings_from_track(c, t, s, min_step_px=0.8, window=11)
+    lab = np.isfinite(h)
+    assert lab.sum() >= 40  # most of the 60 full straight windows get a label
+    assert not lab[~s].any()  # never while turning
+    err = np.degrees(np.abs((h[lab] - true[lab] + np.pi) % (2 * np.pi) - np.pi))
+    assert np.median(err) < 3 and err.max() < 10
+    # image convention: u right, v down; a segment moving up-left has heading in (-pi, -pi/2)
+    assert np.all((h[50:] > -np.pi) & (h[50:] < -np.pi / 2) | ~lab[50:])
+
+
+def test_heading_from_motion_rejects_small_steps_gaps_unseen_and_curves() -> None:
+    n = 30
+    t = np.arange(n) * 100
+    still = np.c_[np.linspace(0, 3, n), np.zeros(n)]  # 0.1 px per frame: noise-level motion
+    assert np.isnan(headings_from_track(still, t, np.ones(n, bool), min_step_px=0.8)).all()
+    line = np.c_[np.arange(n) * 3.0, np.zeros(n)]
+    h = headings_from_track(line, t, np.ones(n, bool))
+    np.testing.assert_allclose(h[4:-4], 0.0, atol=1e-9)  # default window 9
+    assert np.isnan(h[:4]).all() and np.isnan(h[-4:]).all()
+    holed = line.copy()
+    holed[15] = np.nan  # not seen -> no window containing it is labelled
+    assert np.isnan(headings_from_track(holed, t, np.ones(n, bool))[11:20]).all()
+    gap = t.copy()
+    gap[15:] += 1000  # a dropped stretch of frames
+    assert np.isnan(headings_from_track(line, gap, np.ones(n, bool))[11:19]).all()
+    arc = np.c_[60 * np.cos(np.linspace(0, 2, n)), 60 * np.sin(np.linspace(0, 2, n))]
+    assert np.isnan(headings_from_track(arc, t, np.ones(n, bool), max_turn_deg=8)).all()
+    with pytest.raises(ValueError, match="window"):
+        headings_from_track(line, t, np.ones(n, bool), window=4)

@@ -1,0 +1,123 @@
+"""Detector geometry helpers, inference contract and checkpoints."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from relay.detector.model import (
+    Detector,
+    DetectorConfig,
+    DetectorError,
+    DetectorModel,
+    bin_centres,
+    crop_square,
+    decode_heading,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+SMALL = DetectorConfig(frame_w=160, frame_h=128, in_w=80, in_h=64,
+                       pos_channels=(8, 8, 8), crop_channels=(8, 8, 8, 8))
+
+
+def _model(seed: int = 0, cfg: DetectorConfig = SMALL) -> DetectorModel:
+    torch.manual_seed(seed)
+    return DetectorModel(cfg).eval()
+
+
+def test_crop_square_maps_pixel_centres() -> None:
+    frame = np.zeros((128, 160, 3), np.uint8)
+    frame[50, 70] = 200  # one bright pixel at (u, v) = (70, 50)
+    # Crop pixel (i, j) samples u = cu + (j + 0.5 - 8) at 1 px per crop px.
+    exact = crop_square(frame, 70.5, 50.5, 16.0, 16)
+    assert exact[7, 7, 0] == 200 and exact[..., 0].sum() == 200
+    half = crop_square(frame, 70.0, 50.0, 16.0, 16)  # pixel falls between crop pixels
+    assert half[7:9, 7:9, 0].sum() == pytest.approx(200, abs=4)
+    zoom = crop_square(frame, 70.5, 50.5, 32.0, 16)  # 2 px per crop px
+    assert zoom[..., 0].max() > 0 and zoom[..., 0].argmax() // 16 in (7, 8)
+
+
+def test_decode_heading_bin_and_residual() -> None:
+    n = 36
+    c = bin_centres(n)
+    out = torch.zeros(1, 2 * n)
+    out[0, 5] = 10.0
+    out[0, n + 5] = 0.25  # a quarter bin width past the bin centre
+    a = float(decode_heading(out, n)[0])
+    assert math.isclose(a, c[5] + 0.25 * 2 * math.pi / n, abs_tol=1e-6)
+    out[0, n + 5] = 5.0  # residual clamped to one bin
+    assert math.isclose(float(decode_heading(out, n)[0]), c[5] + 2 * math.pi / n, abs_tol=1e-6)
+
+
+def test_detector_output_contract() -> None:
+    det = Detector(_model(), "7")
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (128, 160, 3), dtype=np.uint8)
+    o = det.detect(frame)
+    assert isinstance(o.seen, bool) and 0.0 <= o.score <= 1.0
+    with pytest.raises(DetectorError, match="trained for 160x128"):
+        det.detect(np.zeros((480, 640, 3), np.uint8))
+    with pytest.raises(DetectorError, match="uint8"):
+        det.detect(np.zeros((128, 160), np.float32))
+    # thresholds at 0 -> always seen; the Detection message validates the fields
+    cfg0 = DetectorConfig(**{**SMALL.to_dict(), "heat_threshold": 0.0, "obj_threshold": 0.0})
+    d0 = Detector(_model(cfg=cfg0), "7", "v1")
+    msg = d0.detection(frame, "7", seq=3, stamp_ns=42)
+    assert msg.seen and msg.seq == 3 and msg.stamp_ns == 42 and msg.detector == "v1"
+    x0, y0, x1, y1 = msg.bbox
+    assert x0 <= x1 and y0 <= y1 and -math.pi <= msg.heading <= math.pi
+
+
+def test_checkpoint_round_trip(tmp_path) -> None:
+    m = _model(1)
+    with torch.no_grad():  # make batch-norm statistics non-default so they must round-trip
+        for b in m.modules():
+            if isinstance(b, torch.nn.BatchNorm2d):
+                b.running_mean.uniform_(-0.1, 0.1)
+    p = save_checkpoint(tmp_path / "sub" / "cam7.pt", m, SMALL, "7", {"spin_frames": 10},
+                        {"val_center_px": 1.5})
+    assert not list(p.parent.glob("*.tmp"))  # temp file renamed away
+    ck = load_checkpoint(p)
+    assert ck.config == SMALL and ck.camera_id == "7"
+    assert ck.data_summary == {"spin_frames": 10} and ck.metrics == {"val_center_px": 1.5}
+    assert ck.version.startswith("7-")
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, ck.model.state_dict()[k]), k
+    frame = np.random.default_rng(2).integers(0, 255, (128, 160, 3), dtype=np.uint8)
+    assert Detector(m).detect(frame) == Detector.load(p).detect(frame)
+
+
+def test_missing_corrupt_and_incompatible_checkpoints(tmp_path) -> None:
+    with pytest.raises(DetectorError, match="no checkpoint file"):
+        load_checkpoint(tmp_path / "absent.pt")
+    bad = tmp_path / "garbage.pt"
+    bad.write_bytes(b"\x00not a checkpoint" * 10)
+    with pytest.raises(DetectorError, match=r"garbage\.pt: corrupt checkpoint"):
+        load_checkpoint(bad)
+    good = save_checkpoint(tmp_path / "ok.pt", _model(), SMALL, "7", {}, {})
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(DetectorError, match=r"trunc\.pt: corrupt"):
+        load_checkpoint(trunc)
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something-else"}, other)
+    with pytest.raises(DetectorError, match="not a robot-relay detector checkpoint"):
+        load_checkpoint(other)
+    blob = torch.load(good, weights_only=True)
+    blob["config"]["pos_channels"] = [16, 16, 16]  # weights no longer fit
+    torch.save(blob, other)
+    with pytest.raises(DetectorError, match="weights do not fit the config"):
+        load_checkpoint(other)
+    blob["config"]["bogus"] = 1
+    torch.save(blob, other)
+    with pytest.raises(DetectorError, match="unknown fields"):
+        load_checkpoint(other)
+    blob = torch.load(good, weights_only=True)
+    blob["version"] = 99
+    torch.save(blob, other)
+    with pytest.raises(DetectorError, match="version 99"):
+        load_checkpoint(other)

@@ -1,0 +1,171 @@
+"""Short training runs that must beat untrained models, and simulator data collection."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from edge.sim.scenario import SCENARIO_DIR, load_scenario
+from edge.sim.world import World
+from relay.detector.collect import (
+    CollectSettings,
+    chunks,
+    collect_negatives,
+    collect_spins,
+    collect_walk,
+    load_kind,
+)
+from relay.detector.labels import headings_from_track, wrap_angle
+from relay.detector.model import (
+    DetectorConfig,
+    DetectorModel,
+    DetectorOutput,
+    decode_heading,
+    decode_position,
+    downscale,
+    to_tensor,
+)
+from relay.detector.train import (
+    OrientData,
+    TrainSettings,
+    _orient_batch,
+    position_data,
+    train_orientation,
+    train_position,
+)
+
+CAM = "7"
+TINY = CollectSettings(n_spins=3, spin_turns=0.4, n_negatives=20, walk_frames=160,
+                       chunk_frames=80)
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    torch.set_num_threads(1)
+    return World(load_scenario(SCENARIO_DIR / "default.json5"))
+
+
+@pytest.fixture(scope="module")
+def spin_dir(world: World, tmp_path_factory) -> object:
+    root = tmp_path_factory.mktemp("cam7")
+    collect_spins(world, CAM, root, TINY)
+    collect_negatives(world, CAM, root, TINY)
+    return root
+
+
+def test_spins_are_labelled_and_resumable(world: World, spin_dir) -> None:
+    spins = load_kind(spin_dir, "spins")
+    assert len(spins) == 3
+    for ch in spins:
+        n = len(ch["stamp_ns"])
+        assert len(ch["jpeg_off"]) == n + 1 and ch["boxes"].shape == (n, 4)
+        assert np.all(np.diff(ch["stamp_ns"]) > 0)
+    assert len(load_kind(spin_dir, "negatives")[0]["stamp_ns"]) == 20
+    paths = chunks(spin_dir, "spins")
+    before = {p: p.read_bytes() for p in paths}
+    paths[1].unlink()  # as if interrupted before the second spin was written
+    out = collect_spins(world, CAM, spin_dir, TINY)
+    assert out["spins_written"] == 1
+    assert paths[0].read_bytes() == before[paths[0]]
+    old = np.load(io.BytesIO(before[paths[1]]))["boxes"]
+    np.testing.assert_allclose(np.load(paths[1])["boxes"], old, atol=1.0)  # same spin again
+
+
+def _centre_errors(model: DetectorModel, data, idx) -> np.ndarray:
+    """Argmax centre error (px), thresholds ignored, so an untrained model is scored too."""
+    out = []
+    with torch.no_grad():
+        for i in idx:
+            _, c, _ = decode_position(model.position(to_tensor(downscale(data.frames[i],
+                                                                         model.cfg))[None]),
+                                      model.cfg)
+            out.append(np.linalg.norm(c - data.centers[i]))
+    return np.array(out)
+
+
+def test_short_position_training_beats_untrained(spin_dir) -> None:
+    data = position_data(spin_dir, 0.2)
+    val = np.nonzero(data.val & np.isfinite(data.centers[:, 0]))[0]
+    assert len(val) >= 9
+    torch.manual_seed(0)
+    model = DetectorModel(DetectorConfig()).eval()
+    before = np.median(_centre_errors(model, data, val))
+    s = TrainSettings(max_steps=150, batch=16, eval_every=50, patience=10, max_seconds=40)
+    metrics = train_position(model, data, s, cb=lambda *_: None)
+    after = np.median(_centre_errors(model.eval(), data, val))
+    assert metrics["position_steps"] >= 50
+    assert after < 10.0 and after < 0.2 * before, (before, after)
+
+
+def _synthetic_orient(n: int, rng: np.random.Generator) -> OrientData:
+    """Grey frames with a white disc and an orange arrow pointing along the heading."""
+    frames, boxes, heading = [], [], []
+    for _ in range(n):
+        f = np.full((128, 160, 3), 90, np.uint8)
+        cu, cv_ = rng.uniform(40, 120), rng.uniform(40, 90)
+        a = rng.uniform(-math.pi, math.pi)
+        cv2.circle(f, (round(cu), round(cv_)), 14, (235, 235, 235), -1)
+        d = np.array([math.cos(a), math.sin(a)])
+        p = np.array([cu, cv_])
+        tri = np.array([p + 11 * d, p - 7 * d + 7 * d[::-1] * (1, -1),
+                        p - 7 * d - 7 * d[::-1] * (1, -1)])
+        cv2.fillConvexPoly(f, np.round(tri).astype(np.int32), (30, 70, 230))
+        frames.append(f)
+        boxes.append((cu - 15, cv_ - 15, cu + 15, cv_ + 15))
+        heading.append(a)
+    val = np.zeros(n, bool)
+    val[int(0.8 * n):] = True
+    return OrientData(frames, np.array(boxes), np.array(heading), val)
+
+
+def test_short_orientation_training_beats_untrained() -> None:
+    torch.set_num_threads(1)
+    data = _synthetic_orient(300, np.random.default_rng(0))
+    cfg = DetectorConfig()
+    torch.manual_seed(0)
+    model = DetectorModel(cfg).eval()
+    vx, va = _orient_batch(data, np.nonzero(data.val)[0], cfg, np.random.default_rng(1), False)
+
+    def err() -> float:
+        with torch.no_grad():
+            p = decode_heading(model.orientation(vx), cfg.n_bins).double().numpy()
+        return float(np.median(np.degrees(np.abs(wrap_angle(p - va.numpy())))))
+
+    before = err()
+    s = TrainSettings(max_steps=200, batch=32, eval_every=50, patience=10, max_seconds=40)
+    train_orientation(model, data, s, cb=lambda *_: None)
+    model.eval()
+    after = err()
+    assert after < 15.0 and after < 0.3 * before, (before, after)
+
+
+class _TruthDetector:
+    """Test double for the walk: the scorer's truth as detections (tests only)."""
+
+    def __init__(self, world: World):
+        self.world = world
+
+    def detect(self, frame: np.ndarray, with_heading: bool = True) -> DetectorOutput:
+        t = self.world.truth(CAM)
+        if not t.visible:
+            return DetectorOutput(False)
+        return DetectorOutput(True, t.bbox, t.center, None, 1.0)
+
+
+def test_walk_stays_in_boundary_and_labels_heading(world: World, tmp_path) -> None:
+    out = collect_walk(world, CAM, tmp_path, _TruthDetector(world), TINY)
+    assert len(chunks(tmp_path, "walk")) == 2 and out["walk_resets"] == 0
+    ch = load_kind(tmp_path, "walk")
+    straight = np.concatenate([c["straight"] for c in ch])
+    assert 0.3 < straight.mean() < 1.0  # it drove straight and it turned
+    assert np.concatenate([c["seen"] for c in ch]).mean() > 0.9
+    labelled = sum(np.isfinite(headings_from_track(c["det_center"], c["stamp_ns"],
+                                                   c["straight"])).sum() for c in ch)
+    assert labelled >= 20
+    again = collect_walk(world, CAM, tmp_path, _TruthDetector(world), TINY)
+    assert again["walk_new"] == 0  # resumable: the target is already on disk
