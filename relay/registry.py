@@ -14,6 +14,7 @@ PROCESSES: dict[str, str] = {
     "sim": "edge.sim_node:main",
     "blob-detector": "operators.blob_detector:main",
     "detection-sink": "operators.detection_sink:main",
+    "controller": "operators.controller:main",
 }
 
 
