@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
-from relay.detector.collect import CollectSettings, jpeg_roundtrip
+from relay.detector.collect import CollectSettings, jpeg_roundtrip, out_of_view_positions
 from relay.detector.labels import wrap_angle
 from relay.detector.model import Detector
 from relay.detector.train import TrainSettings, install_camera
@@ -64,22 +64,10 @@ def eval_frames(world: World, cam: str, n_pos: int, n_neg: int, seed: int):
             yield jpeg_roundtrip(world.render(cam), q), t, abs(v)
             got += 1
     world.set_command(0.0, 0.0)
-    xs = [p[0] for r in world.scenario.rooms for p in r.polygon]
-    ys = [p[1] for r in world.scenario.rooms for p in r.polygon]
-    neg = 0
-    while neg < n_neg:
-        x, y = rng.uniform(min(xs), max(xs)), rng.uniform(min(ys), max(ys))
-        if not world.is_reachable(x, y):
-            continue
-        try:
-            world.place_robot(x, y, float(rng.uniform(-math.pi, math.pi)))
-        except ValueError:
-            continue
+    for x, y in out_of_view_positions(world, cam, n_neg, rng):
+        world.place_robot(x, y, float(rng.uniform(-math.pi, math.pi)))
         world.step(1.0 / fps)
-        t = world.truth(cam)
-        if t.bbox is None:
-            yield jpeg_roundtrip(world.render(cam), q), None, 0.0
-            neg += 1
+        yield jpeg_roundtrip(world.render(cam), q), None, 0.0
 
 
 def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int,

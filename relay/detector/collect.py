@@ -181,7 +181,7 @@ def collect_spins(world: Any, cam: str, root: Path, s: CollectSettings,
             "spins_written": written}
 
 
-def _out_of_view_positions(world: Any, cam: str, n: int, rng: np.random.Generator
+def out_of_view_positions(world: Any, cam: str, n: int, rng: np.random.Generator
                            ) -> list[tuple[float, float]]:
     """Reachable floor points where the robot is entirely out of this camera's view."""
     xs = [p[0] for r in world.scenario.rooms for p in r.polygon]
@@ -211,7 +211,7 @@ def collect_negatives(world: Any, cam: str, root: Path, s: CollectSettings,
         return {"negatives": len(np.load(path)["stamp_ns"])}
     rng = np.random.default_rng([s.seed, 12])
     fps = world.scenario.camera(cam).fps
-    spots = _out_of_view_positions(world, cam, max(4, s.n_negatives // 10), rng)
+    spots = out_of_view_positions(world, cam, max(4, s.n_negatives // 10), rng)
     frames, stamps = [], []
     if spots:
         for i in range(s.n_negatives):
