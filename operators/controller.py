@@ -1,0 +1,374 @@
+"""In-camera controller: drives one robot to a pixel target with the detections of a camera.
+
+``relay run controller --robot tb2 --cam 7 [--cam 8 ...] --mask-dir DIR``
+
+For each camera it controls it holds the drivable mask (``DIR/<cam>.png`` with its sidecar,
+as stored by :func:`relay.drivable.save_mask`) and, while it has one, the current target.
+A camera whose mask is missing or corrupt is reported (logged at start, and a goal for it
+fails with the loader's message); the mask is loaded again on the next goal for that camera,
+so masks stored after start are picked up. The other cameras work normally.
+
+Targets:
+
+* a :class:`~relay.messages.Goal` on ``robot/<rid>/goal`` for a camera this controller
+  controls becomes the target (a goal on an obstacle or outside the mask fails at once);
+* a :class:`~relay.messages.Plan` on ``robot/<rid>/plan``: simplification, the target is the
+  **first step whose camera this controller controls**. If that is step 0 it is taken at
+  once; a later step is armed and taken when its camera first sees the robot (after the
+  previous camera's controller handed over). When a step is reached and the next step's
+  camera is also controlled here, the next step is taken directly; when the next camera
+  belongs to another controller this one publishes ``handover`` and stops commanding.
+* any new Goal or Plan for the robot replaces the current target; if that target was being
+  driven a zero command is published first (so a new goal that fails, or one for cameras of
+  another controller, leaves the robot stopped, not running on the last command).
+
+The field towards the target is built once per target (``--field geodesic`` by default,
+``--field potential`` for the paper's). On every seen detection of the camera in control it
+runs :class:`relay.control.HeadingController` and publishes a
+:class:`~relay.messages.CmdVel` stamped with the detection's stamp (seq increasing). A
+detection without a heading uses the direction of motion since the previous seen detection
+(when the robot moved at least 1 px); without either, it publishes nothing for that
+detection. Detections older than the last one handled (stale) are ignored.
+
+Status on ``robot/<rid>/status``: ``driving`` when it takes a target; ``succeeded`` when
+the robot's centre is within ``goal_radius_px`` of it (a zero command, then no more
+commands); ``failed`` with detail ``lost`` when the camera in control reports no seen
+detection for ``lost_timeout_s`` of message time (last seen stamp to newest unseen stamp),
+or when no seen detection at all arrives for ``wall_timeout_s`` of wall-clock time (checked
+by a timer; covers detections that stop entirely); a zero command is published on lost.
+A robot whose pixel cannot reach the target (another free region) gets zero commands and
+fails with detail ``unreachable ...`` after ``lost_timeout_s`` of message time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from relay import runtime
+from relay.config import setting
+from relay.control import ControllerSettings, HeadingController
+from relay.drivable import DrivableError, load_mask
+from relay.field import Field, FieldError, make_field
+from relay.keys import check_name
+from relay.messages import CmdVel, Detection, Goal, Plan, Status
+
+log = logging.getLogger("relay.controller")
+_CTRL = ControllerSettings()
+FIELD_KINDS = ("geodesic", "potential")
+
+
+@dataclass(frozen=True)
+class ControllerOperatorSettings:
+    robot: str = setting("tb2", "robot id whose goals and plans it serves")
+    cam: tuple[str, ...] = setting((), "camera id(s) it controls; repeat --cam or list them")
+    mask_dir: str = setting("masks", "directory holding <cam>.png drivable masks (+ sidecars)")
+    field: str = setting("geodesic", "navigation field: geodesic (no local minima) or "
+                                     "potential (the paper's)")
+    lost_timeout_s: float = setting(
+        1.0, "fail as lost after this much message time (s, detection stamps) without a "
+             "seen detection from the camera in control")
+    wall_timeout_s: float = setting(
+        3.0, "fail as lost after this much wall-clock time (s) without a seen detection "
+             "from the camera in control (detections stopped entirely)")
+    check_period_s: float = setting(0.25, "period of the wall-clock lost check (s)")
+    linear_speed: float = setting(_CTRL.linear_speed, "cruise linear speed (m/s)")
+    max_angular_speed: float = setting(_CTRL.max_angular_speed, "|w| limit (rad/s)")
+    kp: float = setting(_CTRL.kp, "proportional gain (rad/s of w per rad of heading error)")
+    kd: float = setting(_CTRL.kd, "derivative gain (rad/s of w per rad/s of error rate)")
+    goal_radius_px: float = setting(_CTRL.goal_radius_px, "reached within this distance (px)")
+    slowdown_radius_px: float = setting(
+        _CTRL.slowdown_radius_px, "speed scales down inside this distance to the goal (px)")
+    image_yaw_sign: int = setting(
+        _CTRL.image_yaw_sign, "-1 for a camera looking down with v down, +1 if mirrored")
+    guard: bool = setting(_CTRL.guard, "slow-down guards on (off = the paper's law)")
+
+    def __post_init__(self) -> None:
+        check_name(self.robot, "robot id")
+        for cam in self.cam:
+            check_name(cam, "camera id")
+        if len(set(self.cam)) != len(self.cam):
+            raise ValueError(f"cam: cameras listed twice in {self.cam}")
+        if not self.mask_dir:
+            raise ValueError("mask_dir must be set")
+        if self.field not in FIELD_KINDS:
+            raise ValueError(f"field must be one of {', '.join(FIELD_KINDS)}, "
+                             f"got {self.field!r}")
+        for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0 s, got {value}")
+        self.controller_settings()  # validates the gains, speeds and radii
+
+    def controller_settings(self) -> ControllerSettings:
+        return ControllerSettings(
+            kp=self.kp, kd=self.kd, linear_speed=self.linear_speed,
+            max_angular_speed=self.max_angular_speed, goal_radius_px=self.goal_radius_px,
+            slowdown_radius_px=self.slowdown_radius_px, image_yaw_sign=self.image_yaw_sign,
+            guard=self.guard)
+
+
+@dataclass
+class Target:
+    """The pixel the robot drives to in one camera, and the progress towards it."""
+
+    cam: str
+    u: float
+    v: float
+    goal_id: str
+    field: Field
+    plan: Plan | None = None
+    step: int = 0
+    active: bool = True  # False: a later plan step waiting for the robot to appear
+    ref_stamp: int | None = None  # last seen stamp (or first stamp after taking it)
+    ref_wall: float = 0.0  # wall clock of the last seen detection (or of taking it)
+    last_stamp: int = 0  # newest detection stamp of this camera
+    last_center: tuple[float, float] | None = None
+    motion_heading: float | None = None
+
+
+@dataclass
+class CameraState:
+    cam: str
+    mask: np.ndarray | None = None
+    error: str = ""
+    controller: HeadingController = field(default_factory=HeadingController)
+
+
+class Controller:
+    role = "controller"
+
+    def __init__(self, settings: ControllerOperatorSettings,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.settings = settings
+        self.clock = clock
+        self.cams: dict[str, CameraState] = {}
+        self.target: Target | None = None
+        self.seq = 0
+
+    # --- setup ------------------------------------------------------------------------------
+    def setup(self, ctx: runtime.Context) -> None:
+        self.ctx = ctx
+        s = self.settings
+        if not s.cam:
+            ctx.log.warning("no --cam given: this controller controls no camera")
+        elif not Path(s.mask_dir).is_dir():
+            ctx.log.warning("mask directory %s does not exist: no camera controllable yet "
+                            "(masks are looked for again on each goal)", s.mask_dir)
+        for cam in s.cam:
+            state = CameraState(cam, controller=HeadingController(s.controller_settings()))
+            self.cams[cam] = state
+            if Path(s.mask_dir).is_dir():
+                self._load(state)
+            else:
+                state.error = f"mask directory {s.mask_dir} does not exist"
+            ctx.subscribe(ctx.keys.detection(cam), Detection, self.on_detection)
+        ctx.subscribe(ctx.keys.goal(s.robot), Goal, self.on_goal)
+        ctx.subscribe(ctx.keys.plan(s.robot), Plan, self.on_plan)
+        ctx.every(s.check_period_s, self.check_lost)
+
+    def _load(self, state: CameraState) -> bool:
+        try:
+            state.mask, _meta = load_mask(Path(self.settings.mask_dir) / f"{state.cam}.png")
+        except DrivableError as exc:
+            state.mask, state.error = None, str(exc)
+            self.ctx.log.warning("camera %s is not controllable: %s", state.cam, exc)
+            return False
+        state.error = ""
+        self.ctx.log.info("camera %s: drivable mask %dx%d loaded", state.cam,
+                          state.mask.shape[1], state.mask.shape[0])
+        return True
+
+    # --- helpers ----------------------------------------------------------------------------
+    def _status(self, state: str, stamp_ns: int, *, goal_id: str = "", cam: str = "",
+                step: int = 0, steps: int = 0, detail: str = ""):
+        return self.ctx.keys.status(self.settings.robot), Status(
+            robot=self.settings.robot, stamp_ns=stamp_ns, state=state, goal_id=goal_id,
+            cam=cam, step=step, steps=steps, detail=detail)
+
+    def _target_status(self, t: Target, state: str, stamp_ns: int, detail: str = ""):
+        return self._status(state, stamp_ns, goal_id=t.goal_id, cam=t.cam, step=t.step,
+                            steps=len(t.plan.steps) if t.plan else 0, detail=detail)
+
+    def _cmd(self, v: float, w: float, stamp_ns: int, cam: str):
+        self.seq += 1
+        return self.ctx.keys.cmd_vel(self.settings.robot), CmdVel(
+            robot=self.settings.robot, v=v, w=w, stamp_ns=stamp_ns, seq=self.seq, cam=cam)
+
+    def _take(self, cam: str, u: float, v: float, goal_id: str, stamp_ns: int,
+              plan: Plan | None = None, step: int = 0, active: bool = True) -> list:
+        """Build the field and make (u, v) in ``cam`` the target; publications to send."""
+        state = self.cams[cam]
+        steps = len(plan.steps) if plan else 0
+        if state.mask is None and not self._load(state):
+            return [self._status("failed", stamp_ns, goal_id=goal_id, cam=cam, step=step,
+                                 steps=steps, detail=f"camera {cam} has no drivable mask: "
+                                                     f"{state.error}")]
+        try:
+            fld = make_field(self.settings.field, state.mask, (u, v))
+        except FieldError as exc:
+            return [self._status("failed", stamp_ns, goal_id=goal_id, cam=cam, step=step,
+                                 steps=steps, detail=f"bad target in camera {cam}: {exc}")]
+        state.controller.reset()
+        self.target = Target(cam, u, v, goal_id, fld, plan, step, active,
+                             ref_wall=self.clock())
+        if not active:
+            return []
+        return [self._target_status(self.target, "driving", stamp_ns)]
+
+    def _finish(self, state: str, stamp_ns: int, detail: str = "") -> list:
+        t = self.target
+        assert t is not None
+        self.target = None
+        return [self._cmd(0.0, 0.0, stamp_ns, t.cam),
+                self._target_status(t, state, stamp_ns, detail)]
+
+    # --- targets ----------------------------------------------------------------------------
+    def _drop(self, stamp_ns: int) -> list:
+        """Forget the current target; a zero command if it was driving (superseded)."""
+        t, self.target = self.target, None
+        if t is None or not t.active:
+            return []
+        return [self._cmd(0.0, 0.0, max(stamp_ns, t.last_stamp), t.cam)]
+
+    def on_goal(self, key: str, goal: Goal):
+        if goal.robot != self.settings.robot:
+            return None
+        out = self._drop(goal.stamp_ns)
+        if goal.cam not in self.cams:
+            return out  # another camera's controller drives now
+        return out + self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns)
+
+    def on_plan(self, key: str, plan: Plan):
+        if plan.robot != self.settings.robot:
+            return None
+        out = self._drop(plan.stamp_ns)
+        index = next((i for i, s in enumerate(plan.steps) if s.cam in self.cams), None)
+        if index is None:
+            return out  # no step for a camera of ours
+        step = plan.steps[index]
+        return out + self._take(step.cam, step.u, step.v, plan.goal_id, plan.stamp_ns, plan,
+                                index, active=index == 0)
+
+    # --- control ----------------------------------------------------------------------------
+    def on_detection(self, key: str, det: Detection):
+        t = self.target
+        if t is None or det.cam != t.cam:
+            return None
+        if det.stamp_ns < t.last_stamp:
+            return None  # stale: older than what was already handled
+        t.last_stamp = det.stamp_ns
+        out: list = []
+        if not t.active:
+            if not det.seen:
+                return None
+            t.active = True  # the robot appeared in the camera of the armed step
+            t.ref_wall = self.clock()
+            out.append(self._target_status(t, "driving", det.stamp_ns))
+        if not det.seen or det.center is None:
+            return out + self._check_stamp_timeout(det.stamp_ns, "lost")
+        heading = det.heading
+        if t.last_center is not None:
+            du, dv = det.center[0] - t.last_center[0], det.center[1] - t.last_center[1]
+            if math.hypot(du, dv) >= 1.0:
+                t.motion_heading = math.atan2(dv, du)
+        t.last_center = det.center
+        if heading is None:
+            heading = t.motion_heading
+        state = self.cams[t.cam]
+        if heading is None:  # no heading yet: cannot steer, but the robot is not lost
+            t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
+            return out
+        cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field)
+        if cmd.status == "stale":
+            return out
+        if cmd.status == "reached":
+            return out + self._reached(det.stamp_ns)
+        if cmd.status == "unreachable":
+            out.append(self._cmd(0.0, 0.0, det.stamp_ns, t.cam))
+            return out + self._check_stamp_timeout(
+                det.stamp_ns, f"unreachable: robot at ({det.center[0]:.1f}, "
+                              f"{det.center[1]:.1f}) cannot reach the target in {t.cam}")
+        t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
+        out.append(self._cmd(cmd.v, cmd.w, det.stamp_ns, t.cam))
+        return out
+
+    def _check_stamp_timeout(self, stamp_ns: int, detail: str) -> list:
+        t = self.target
+        assert t is not None
+        if t.ref_stamp is None:
+            t.ref_stamp = stamp_ns  # first detection since the target: start counting here
+            return []
+        if (stamp_ns - t.ref_stamp) * 1e-9 > self.settings.lost_timeout_s:
+            self.ctx.log.warning("%s: %s", t.cam, detail)
+            return self._finish("failed", stamp_ns, detail)
+        return []
+
+    def _reached(self, stamp_ns: int) -> list:
+        t = self.target
+        assert t is not None
+        plan = t.plan
+        if plan is None or t.step == len(plan.steps) - 1:
+            return self._finish("succeeded", stamp_ns)
+        nxt = plan.steps[t.step + 1]
+        if nxt.cam in self.cams:  # this controller drives the next step too
+            out = [self._cmd(0.0, 0.0, stamp_ns, t.cam)]
+            self.target = None
+            return out + self._take(nxt.cam, nxt.u, nxt.v, plan.goal_id, stamp_ns, plan,
+                                    t.step + 1)
+        return self._finish("handover", stamp_ns,
+                            f"reached step {t.step} in {t.cam}; {nxt.cam} takes over")
+
+    def check_lost(self):
+        t = self.target
+        if t is None or not t.active:
+            return None
+        if self.clock() - t.ref_wall > self.settings.wall_timeout_s:
+            self.ctx.log.warning("%s: no seen detection for %.1f s of wall-clock time", t.cam,
+                                 self.settings.wall_timeout_s)
+            return self._finish("failed", t.last_stamp, "lost")
+        return None
+
+
+def _merge_repeated(argv: list[str], flag: str) -> list[str]:
+    """``--cam 7 --cam 8`` -> ``--cam 7 8`` (argparse keeps only the last of repeated
+    ``nargs='*'`` flags)."""
+    values: list[str] = []
+    rest: list[str] = []
+    i, seen = 0, False
+    while i < len(argv):
+        arg = argv[i]
+        if arg == flag:
+            seen = True
+            i += 1
+            while i < len(argv) and not argv[i].startswith("-"):
+                values.append(argv[i])
+                i += 1
+            continue
+        if arg.startswith(flag + "="):
+            seen = True
+            values.append(arg.split("=", 1)[1])
+        else:
+            rest.append(arg)
+        i += 1
+    return [*rest, flag, *values] if seen else rest
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    args = _merge_repeated(list(sys.argv[1:] if argv is None else argv), "--cam")
+
+    def factory(cfg: ControllerOperatorSettings) -> Controller:
+        if not cfg.cam:
+            raise ValueError("give at least one --cam to control")
+        return Controller(cfg)
+
+    return runtime.main(factory, args, role="controller", settings=ControllerOperatorSettings,
+                        description=__doc__)

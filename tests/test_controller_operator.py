@@ -1,0 +1,288 @@
+"""The in-camera controller operator on synthetic masks, without a simulator or network."""
+
+import math
+
+import numpy as np
+import pytest
+
+from operators.controller import Controller, ControllerOperatorSettings, _merge_repeated
+from relay import config
+from relay.control import HeadingController
+from relay.drivable import save_mask
+from relay.fakebus import OperatorHarness
+from relay.field import make_field
+from relay.keys import Keys
+from relay.messages import CmdVel, Detection, Goal, Plan, PlanStep, Status
+
+K = Keys()
+ROBOT = "tb2"
+W, H = 160, 120
+S = 1_000_000_000  # ns per s
+
+
+def open_mask() -> np.ndarray:
+    mask = np.full((H, W), 255, np.uint8)
+    mask[:, :4] = 0  # a wall on the left edge
+    mask[40:80, 100:120] = 0  # a block in the middle right
+    return mask
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def mask_dir(tmp_path):
+    for cam in ("7", "8"):
+        save_mask(tmp_path / f"{cam}.png", open_mask(), {"cam": cam, "prompt": [80, 20],
+                                                          "backend": "test"})
+    return tmp_path
+
+
+def make(mask_dir, cams=("7", "8"), clock=None, **kw):
+    settings = config.load(ControllerOperatorSettings, robot=ROBOT, cam=cams,
+                           mask_dir=str(mask_dir), **kw)
+    return OperatorHarness(Controller(settings, clock=clock or Clock()))
+
+
+def det(cam, stamp_s, center=None, heading=0.0, seq=0):
+    if center is None:
+        return Detection(cam=cam, seq=seq, stamp_ns=int(stamp_s * S), seen=False)
+    u, v = center
+    return Detection(cam=cam, seq=seq, stamp_ns=int(stamp_s * S), seen=True,
+                     bbox=(u - 5, v - 5, u + 5, v + 5), center=center, heading=heading,
+                     score=0.9, width=W, height=H)
+
+
+def of(out, cls):
+    return [m for _, m in out if isinstance(m, cls)]
+
+
+def goal(cam, u, v, gid="g1"):
+    return Goal(robot=ROBOT, cam=cam, u=u, v=v, goal_id=gid, stamp_ns=5)
+
+
+def test_goal_publishes_driving(mask_dir):
+    h = make(mask_dir)
+    out = h.send(K.goal(ROBOT), goal("7", 60, 100))
+    assert [(k, m.state, m.cam, m.goal_id) for k, m in out] == \
+        [(K.status(ROBOT), "driving", "7", "g1")]
+
+
+def test_seen_detection_gives_pd_command_with_detection_stamp(mask_dir):
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    # Robot at (40, 20) facing +u; the goal is straight down the image (v+), so the desired
+    # heading is +pi/2, the error +pi/2 and w = image_yaw_sign * PD(e) < 0 for a camera
+    # looking down (see relay/control.py).
+    out = h.send(K.detection("7"), det("7", 1.0, (40.0, 20.0), heading=0.0, seq=3))
+    [(key, cmd)] = out
+    assert key == K.cmd_vel(ROBOT)
+    assert isinstance(cmd, CmdVel) and cmd.robot == ROBOT and cmd.cam == "7"
+    assert cmd.stamp_ns == 1 * S
+    reference = HeadingController(h.operator.settings.controller_settings())
+    fld = make_field("geodesic", open_mask(), (40, 100))
+    ref = reference.step((40.0, 20.0), 0.0, 1 * S, fld)
+    assert cmd.w == pytest.approx(ref.w) and cmd.v == pytest.approx(ref.v)
+    assert cmd.w < 0
+    # Now facing the goal: the D term (error rate by stamps) is the reference's too.
+    [(_, cmd2)] = h.send(K.detection("7"), det("7", 1.1, (40.0, 22.0), heading=math.pi / 2))
+    ref2 = reference.step((40.0, 22.0), math.pi / 2, int(1.1 * S), fld)
+    assert cmd2.w == pytest.approx(ref2.w) and cmd2.v == pytest.approx(ref2.v)
+    assert cmd2.v > 0 and cmd2.seq > cmd.seq and cmd2.stamp_ns == int(1.1 * S)
+
+
+def test_potential_field_option(mask_dir):
+    h = make(mask_dir, field="potential")
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    [(_, cmd)] = h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=0.0))
+    assert cmd.w < 0
+    assert type(h.operator.target.field).__name__ == "PotentialField"
+
+
+def test_reached_publishes_succeeded_zero_command_then_nothing(mask_dir):
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    h.send(K.detection("7"), det("7", 1.0, (40.0, 60.0), heading=math.pi / 2))
+    out = h.send(K.detection("7"), det("7", 2.0, (41.0, 98.0), heading=math.pi / 2))
+    [cmd] = of(out, CmdVel)
+    assert (cmd.v, cmd.w, cmd.stamp_ns) == (0.0, 0.0, 2 * S)
+    [st] = of(out, Status)
+    assert st.state == "succeeded" and st.goal_id == "g1"
+    assert h.send(K.detection("7"), det("7", 2.1, (50.0, 90.0))) == []
+    assert h.tick() == []
+
+
+def test_lost_by_stamps_stops_and_fails(mask_dir):
+    h = make(mask_dir, lost_timeout_s=1.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=math.pi / 2))
+    assert h.send(K.detection("7"), det("7", 1.5)) == []
+    assert h.send(K.detection("7"), det("7", 2.0)) == []  # exactly the timeout: not yet
+    out = h.send(K.detection("7"), det("7", 2.1))
+    [cmd] = of(out, CmdVel)
+    assert (cmd.v, cmd.w, cmd.stamp_ns) == (0.0, 0.0, int(2.1 * S))
+    [st] = of(out, Status)
+    assert (st.state, st.detail, st.cam) == ("failed", "lost", "7")
+    assert h.send(K.detection("7"), det("7", 2.2, (40.0, 40.0))) == []  # no more commands
+
+
+def test_lost_without_any_seen_detection_counts_from_first_stamp(mask_dir):
+    h = make(mask_dir, lost_timeout_s=0.5)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    assert h.send(K.detection("7"), det("7", 10.0)) == []
+    out = h.send(K.detection("7"), det("7", 10.6))
+    assert [m.detail for m in of(out, Status)] == ["lost"]
+
+
+def test_lost_by_wall_clock_when_detections_stop(mask_dir):
+    clock = Clock()
+    h = make(mask_dir, clock=clock, wall_timeout_s=2.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=math.pi / 2))
+    clock.now += 1.5
+    assert h.tick() == []
+    clock.now += 1.0
+    out = h.tick()
+    [cmd] = of(out, CmdVel)
+    assert (cmd.v, cmd.w, cmd.stamp_ns) == (0.0, 0.0, 1 * S)
+    assert [(m.state, m.detail) for m in of(out, Status)] == [("failed", "lost")]
+    assert h.tick() == []
+
+
+def test_goal_on_obstacle_or_outside_fails_clearly(mask_dir):
+    h = make(mask_dir)
+    [(_, st)] = h.send(K.goal(ROBOT), goal("7", 110, 60))
+    assert st.state == "failed" and "obstacle" in st.detail and st.cam == "7"
+    [(_, st)] = h.send(K.goal(ROBOT), goal("7", 500, 60))
+    assert st.state == "failed" and "outside" in st.detail
+    assert h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0))) == []
+
+
+def test_other_cameras_and_goals_are_ignored(mask_dir):
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    # Camera 8 is controlled but not in control; camera 9 is not controlled at all.
+    assert h.send(K.detection("8"), det("8", 1.0, (40.0, 30.0))) == []
+    assert h.send(K.detection("9"), det("9", 1.0, (40.0, 30.0))) == []
+    assert h.send(K.detection("8"), det("8", 5.0)) == []  # no lost from another camera
+    assert len(of(h.send(K.detection("7"), det("7", 1.2, (40.0, 30.0))), CmdVel)) == 1
+    # A goal for another robot is not heard; a goal for a camera of another controller
+    # hands the robot over to it: silence here.
+    assert h.send(K.goal("other"), goal("7", 40, 100)) == []
+    [(key, stop)] = h.send(K.goal(ROBOT), goal("9", 40, 100))
+    assert key == K.cmd_vel(ROBOT) and (stop.v, stop.w, stop.stamp_ns) == (0.0, 0.0, 1.2 * S)
+    assert h.send(K.detection("7"), det("7", 1.3, (40.0, 30.0))) == []
+
+
+def test_new_failing_goal_while_driving_stops_the_robot(mask_dir):
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0)))
+    out = h.send(K.goal(ROBOT), goal("7", 110, 60, gid="g2"))
+    assert [(c.v, c.w) for c in of(out, CmdVel)] == [(0.0, 0.0)]
+    assert [(m.state, m.goal_id) for m in of(out, Status)] == [("failed", "g2")]
+    assert h.send(K.detection("7"), det("7", 1.1, (40.0, 30.0))) == []
+
+
+def test_missing_mask_for_one_camera_fails_that_camera_only(tmp_path):
+    save_mask(tmp_path / "7.png", open_mask(), {"cam": "7", "prompt": [80, 20],
+                                                "backend": "test"})
+    (tmp_path / "8.png").write_bytes(b"not a png")
+    h = make(tmp_path, cams=("7", "8", "9"))
+    for cam, text in (("8", "corrupt"), ("9", "does not exist")):
+        [(_, st)] = h.send(K.goal(ROBOT), goal(cam, 40, 100))
+        assert st.state == "failed" and st.cam == cam
+        assert f"camera {cam} has no drivable mask" in st.detail and text in st.detail
+    [(_, st)] = h.send(K.goal(ROBOT), goal("7", 40, 100))
+    assert st.state == "driving"
+    assert len(of(h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0))), CmdVel)) == 1
+
+
+def test_missing_mask_dir_is_not_an_error_and_masks_load_later(tmp_path):
+    h = make(tmp_path / "nowhere", cams=("7",))
+    assert h.ctx.subscriptions
+    [(_, st)] = h.send(K.goal(ROBOT), goal("7", 40, 100))
+    assert st.state == "failed" and "does not exist" in st.detail
+    save_mask(tmp_path / "nowhere" / "7.png", open_mask(), {"cam": "7"})
+    [(_, st)] = h.send(K.goal(ROBOT), goal("7", 40, 100))
+    assert st.state == "driving"
+
+
+def test_default_settings_build():
+    settings = config.load(ControllerOperatorSettings)
+    assert settings.field == "geodesic" and settings.cam == ()
+    h = OperatorHarness(Controller(settings))
+    assert h.ctx.subscriptions
+    with pytest.raises(config.ConfigError, match="field"):
+        config.load(ControllerOperatorSettings, field="magic")
+    with pytest.raises(config.ConfigError, match="lost_timeout_s"):
+        config.load(ControllerOperatorSettings, lost_timeout_s=0.0)
+    with pytest.raises(config.ConfigError, match="goal_radius_px"):
+        config.load(ControllerOperatorSettings, goal_radius_px=-1.0)
+
+
+def plan(*steps):
+    return Plan(robot=ROBOT, goal_id="p1", stamp_ns=7, steps=tuple(
+        PlanStep(cam, u, v, nxt) for cam, u, v, nxt in steps))
+
+
+def test_plan_first_step_of_ours_then_handover(mask_dir):
+    h = make(mask_dir, cams=("7",))
+    out = h.send(K.plan(ROBOT), plan(("7", 40, 100, "5"), ("5", 10, 10, None)))
+    [st] = of(out, Status)
+    assert (st.state, st.step, st.steps, st.goal_id) == ("driving", 0, 2, "p1")
+    out = h.send(K.detection("7"), det("7", 1.0, (40.0, 99.0)))
+    [st] = of(out, Status)
+    assert st.state == "handover" and "5 takes over" in st.detail
+    assert [c.v for c in of(out, CmdVel)] == [0.0]
+
+
+def test_plan_later_step_is_armed_until_its_camera_sees_the_robot(mask_dir):
+    h = make(mask_dir, cams=("7",), lost_timeout_s=0.5)
+    assert h.send(K.plan(ROBOT), plan(("5", 10, 10, "7"), ("7", 40, 100, None))) == []
+    assert h.send(K.detection("7"), det("7", 1.0)) == []
+    assert h.send(K.detection("7"), det("7", 9.0)) == []  # not lost: not in control yet
+    assert h.tick() == []
+    out = h.send(K.detection("7"), det("7", 9.1, (40.0, 30.0), heading=math.pi / 2))
+    assert [(m.state, m.step) for m in of(out, Status)] == [("driving", 1)]
+    assert len(of(out, CmdVel)) == 1
+    out = h.send(K.detection("7"), det("7", 9.2, (40.0, 98.0)))
+    assert [m.state for m in of(out, Status)] == ["succeeded"]
+
+
+def test_plan_with_both_cameras_ours_moves_on(mask_dir):
+    h = make(mask_dir)
+    h.send(K.plan(ROBOT), plan(("7", 40, 100, "8"), ("8", 60, 20, None)))
+    out = h.send(K.detection("7"), det("7", 1.0, (40.0, 99.0)))
+    assert [(m.state, m.cam, m.step) for m in of(out, Status)] == [("driving", "8", 1)]
+    assert h.send(K.detection("7"), det("7", 1.1, (40.0, 30.0))) == []
+    assert len(of(h.send(K.detection("8"), det("8", 1.1, (40.0, 60.0))), CmdVel)) == 1
+
+
+def test_heading_from_motion_when_detector_has_none(mask_dir):
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    assert h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=None)) == []
+    [(_, cmd)] = h.send(K.detection("7"), det("7", 1.1, (40.0, 33.0), heading=None))
+    ref = HeadingController(h.operator.settings.controller_settings()).step(
+        (40.0, 33.0), math.pi / 2, int(1.1 * S), make_field("geodesic", open_mask(), (40, 100)))
+    assert cmd.w == pytest.approx(ref.w)  # heading = direction of motion (down the image)
+
+
+def test_stale_detection_is_ignored(mask_dir):
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    assert h.send(K.detection("7"), det("7", 2.0, (40.0, 30.0)))
+    assert h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0))) == []
+
+
+def test_repeated_cam_flags_merge():
+    assert _merge_repeated(["--robot", "tb2", "--cam", "7", "--cam=8", "--cam", "9", "10",
+                            "--mask-dir", "m"], "--cam") == \
+        ["--robot", "tb2", "--mask-dir", "m", "--cam", "7", "8", "9", "10"]
+    assert _merge_repeated(["--robot", "x"], "--cam") == ["--robot", "x"]
