@@ -48,6 +48,22 @@ class Router:
         self.session.close()
 
 
+def eventually(probe: Callable[[], object], timeout: float = 10.0, interval: float = 0.2):
+    """Call ``probe`` until it returns something truthy or ``timeout`` passes; return the last.
+
+    For conditions that can only be asked, not awaited (a liveliness query answered by the
+    router, say): each call is a bounded query of its own.
+    """
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        value = probe()
+        if value or time.monotonic() >= deadline:
+            return value
+        time.sleep(interval)
+
+
 class Signal:
     """A condition a test waits on: callbacks call ``update()``, the test ``wait(pred)``s."""
 

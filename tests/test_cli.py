@@ -3,7 +3,7 @@
 import threading
 
 import pytest
-from support import Signal, free_port, run_relay
+from support import Signal, eventually, free_port, run_relay
 
 from relay import messages as m
 from relay.keys import Keys
@@ -81,8 +81,10 @@ def test_status_and_graph_over_a_router(router, make_bus):
         seen = []
         watcher.watch_alive(K.alive_all(), lambda k, a: (seen.append(k), alive.update()))
         assert alive.wait(lambda: K.alive("graph", "g1") in seen)
-        status = run_relay("status", "--connect", router.endpoint)
-        assert status.returncode == 0, status.stderr
+        # The router answers the query; it may learn of the token a moment after the watcher.
+        status = eventually(lambda: (lambda p: p if "g1" in p.stdout else None)(
+            run_relay("status", "--connect", router.endpoint)), timeout=15)
+        assert status and status.returncode == 0
         assert "graph" in status.stdout and "g1" in status.stdout
         shown = run_relay("graph", "--connect", router.endpoint)
         assert shown.returncode == 0, shown.stderr

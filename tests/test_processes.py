@@ -4,7 +4,7 @@ import json
 import signal
 
 import pytest
-from support import Signal, free_port, run_relay
+from support import Signal, eventually, free_port, run_relay
 
 from relay.keys import Keys
 
@@ -47,12 +47,16 @@ def test_smoke_dataflow_end_to_end_with_status(children):
         roles = {"edge-camera", "blob-detector", "detection-sink"}
         assert changed.wait(lambda: roles <= {K.parse(k).role for k, a in events if a},
                             timeout=30)
-        status = run_relay("status", "--connect", endpoint, "--json")
+        def listed_roles():
+            status = run_relay("status", "--connect", endpoint, "--json")
+            assert status.returncode == 0, status.stderr
+            rows = {row["role"]: row for row in json.loads(status.stdout)}
+            return rows if roles | {"router"} <= set(rows) else None
+
+        listed = eventually(listed_roles, timeout=15)
     finally:
         bus.close()
-    assert status.returncode == 0, status.stderr
-    listed = {row["role"]: row for row in json.loads(status.stdout)}
-    assert roles | {"router"} <= set(listed)
+    assert listed, "relay status never listed the dataflow's processes"
     assert listed["detection-sink"]["id"] == "sink"
     rest = children.output(demo, timeout=60)
     assert demo.returncode == 0, rest

@@ -3,7 +3,7 @@
 import threading
 
 import pytest
-from support import Signal
+from support import Signal, eventually
 from test_runtime_fake import Recorder, frame
 
 from relay import messages as m
@@ -80,11 +80,14 @@ def test_liveliness_token_follows_the_runner(make_bus):
     thread = threading.Thread(target=runner.run, daemon=True)
     thread.start()
     key = K.alive("recorder", "lv")
-    assert changed.wait(lambda: seen.get(key) is True)
-    alive_now = watcher.alive(K.alive_all())
-    assert alive_now == [key], alive_now
-    runner.request_stop()
-    thread.join(10)
+    try:
+        assert changed.wait(lambda: seen.get(key) is True)
+        # A query is answered by the router, which may learn of the token a moment later.
+        alive_now = eventually(lambda: watcher.alive(K.alive_all(), timeout_s=1.0))
+        assert alive_now == [key], alive_now
+    finally:
+        runner.request_stop()
+        thread.join(10)
     assert changed.wait(lambda: seen.get(key) is False)
 
 
