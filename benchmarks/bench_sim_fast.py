@@ -18,7 +18,6 @@ import argparse
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,13 +25,8 @@ import time
 from edge.sim.scenario import load_scenario
 from edge.sim.world import World
 from edge.sim_node import SimNode, SimSettings
+from relay.bus import free_loopback_endpoint
 from relay.fakebus import OperatorHarness
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def baseline(scenario: str, seconds: float) -> tuple[float, int, int]:
@@ -52,7 +46,7 @@ def baseline(scenario: str, seconds: float) -> tuple[float, int, int]:
 
 
 def end_to_end(scenario: str, seconds: float, detector_on: bool) -> tuple[float, float, str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_loopback_endpoint()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     relay = [sys.executable, "-m", "relay"]
     router = subprocess.Popen([*relay, "router", "--listen", endpoint, "--log-level",

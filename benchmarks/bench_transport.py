@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,7 +28,7 @@ import time
 import numpy as np
 
 from relay import messages as m
-from relay.bus import ZenohBus, ZenohOptions
+from relay.bus import ZenohBus, ZenohOptions, free_loopback_endpoint
 from relay.keys import Keys
 
 K = Keys("bench")
@@ -47,12 +46,6 @@ class Hop:
     def on_frame(self, key, frame):
         return DST, m.Frame("dst", frame.seq, frame.stamp_ns, frame.width, frame.height,
                             frame.jpeg)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bus(endpoint: str) -> ZenohBus:
@@ -115,7 +108,7 @@ def main() -> int:
 
         return Runner(Hop(), bus(args.hop), keys=K, ident="hop").run()
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_loopback_endpoint()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     router = subprocess.Popen([sys.executable, "-m", "relay", "router", "--listen", endpoint,
                                "--prefix", "bench", "--log-level", "warning"],

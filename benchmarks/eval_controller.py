@@ -41,29 +41,13 @@ from edge.drivers.base import GovernorConfig, SafetyGovernor
 from edge.robot import RobotEdgeCore
 from edge.sim.scenario import load_scenario
 from edge.sim.world import World
-from edge.sim_node import CONTROL_PERIOD_NS, resolve_scenario
+from edge.sim_node import CONTROL_PERIOD_NS, WorldBase, resolve_scenario
 from operators.controller import Controller, ControllerOperatorSettings
 from relay.drivable import save_mask
 from relay.fakebus import OperatorHarness
 from relay.messages import CmdVel, Detection, Goal, Status
 
 ROBOT = "tb2"
-
-
-class WorldBase:
-    """The simulated base as a BaseDriver (as edge/sim_node.py's _WorldBase)."""
-
-    def __init__(self, world: World) -> None:
-        self.world = world
-
-    def send(self, v: float, w: float) -> None:
-        self.world.set_command(v, w)
-
-    def stop(self) -> None:
-        self.world.set_command(0.0, 0.0)
-
-    def close(self) -> None:
-        self.stop()
 
 
 @dataclass
@@ -103,25 +87,14 @@ def make_trials(world: World, cam: str, mask: np.ndarray, n: int, seed: int,
         i, j = rng.integers(len(pos), size=2)
         th = float(rng.uniform(-math.pi, math.pi))
         x, y = map(float, pos[i])
-        try:
-            world.place_robot(x, y, th)
-        except ValueError:
-            stats["place_errors"] += 1
-            continue
-        t0 = world.truth(cam)
-        if not t0.visible or t0.center is None:
+        t0 = _visible_centre(world, cam, (x, y, th), stats)
+        if t0 is None:
             continue
         if require_start_in_mask and not in_mask(mask, t0.center):
             stats["start_off_mask"] += 1
             continue
-        gx, gy = map(float, pos[j])
-        try:
-            world.place_robot(gx, gy, th)
-        except ValueError:
-            stats["place_errors"] += 1
-            continue
-        tg = world.truth(cam)
-        if tg.center is None or not tg.visible:
+        tg = _visible_centre(world, cam, (*map(float, pos[j]), th), stats)
+        if tg is None:
             continue
         if not in_mask(mask, tg.center):
             stats["goal_off_mask"] += 1
@@ -131,6 +104,18 @@ def make_trials(world: World, cam: str, mask: np.ndarray, n: int, seed: int,
             continue
         trials.append(Trial((x, y, th), t0.center, tg.center))
     return trials, stats
+
+
+def _visible_centre(world: World, cam: str, pose: tuple[float, float, float],
+                    stats: dict[str, int]):
+    """Place the robot at ``pose``; its truth in ``cam`` if it is visible there, else None."""
+    try:
+        world.place_robot(*pose)
+    except ValueError:
+        stats["place_errors"] += 1
+        return None
+    truth = world.truth(cam)
+    return truth if truth.visible and truth.center is not None else None
 
 
 def run_trial(world: World, cam: str, harness: OperatorHarness, trial: Trial, index: int,

@@ -129,7 +129,7 @@ class SimNode:
         # The simulated robot's edge: the same ordering, limits and watchdog as a real one.
         self.edge_core = RobotEdgeCore(SafetyGovernor(GovernorConfig(
             max_linear=spec.max_linear, max_angular=spec.max_angular,
-            timeout_s=settings.watchdog_s)), _WorldBase(self.world))
+            timeout_s=settings.watchdog_s)), WorldBase(self.world))
         self.wall_clock = wall_clock
         self.seq = dict.fromkeys(self.cams, 0)
         self.period_ns = {c: round(1e9 / self.world.camera(c).fps) for c in self.cams}
@@ -347,7 +347,7 @@ class SimNode:
         return out
 
 
-class _WorldBase:
+class WorldBase:
     """The simulated base as a :class:`~edge.drivers.base.BaseDriver`."""
 
     def __init__(self, world: World) -> None:

@@ -269,6 +269,15 @@ class ZenohBus:
         self.session.close()
 
 
+def free_loopback_endpoint() -> str:
+    """``tcp/127.0.0.1:<port>`` with a port that was free a moment ago (demos, tests)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
 def undeclare_all(handles: Sequence[Handle]) -> None:
     for handle in handles:
         try:

@@ -136,29 +136,18 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from relay import launch
+    from relay.bus import free_loopback_endpoint
 
-    listen = args.listen or f"tcp/127.0.0.1:{_free_port()}"
+    listen = args.listen or free_loopback_endpoint()
     print("relay demo: smoke dataflow (synthetic camera -> blob detector -> sink) through a "
           f"router on {listen}")
     flow_file = DATAFLOWS / "smoke.json5"
     text = flow_file.read_text().replace("tcp/127.0.0.1:7447", listen)
     flow = launch.parse_dataflow(text, str(flow_file))
-    launcher = launch.Launcher(flow, prefix=args.prefix, log_level=args.log_level)
-    import signal
-
-    signal.signal(signal.SIGINT, lambda *_: launcher.request_stop())
-    signal.signal(signal.SIGTERM, lambda *_: launcher.request_stop())
-    code = launcher.run()
+    code = launch.run_until_signalled(
+        launch.Launcher(flow, prefix=args.prefix, log_level=args.log_level))
     print("relay demo: " + ("finished" if code == 0 else f"failed (exit {code})"))
     return code
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def build_parser() -> argparse.ArgumentParser:

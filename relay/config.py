@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
@@ -29,6 +30,26 @@ def setting(default: Any, help: str, **kwargs: Any) -> Any:
     if isinstance(default, list | dict | set):
         raise TypeError("use a tuple for sequence defaults (settings are frozen)")
     return dataclasses.field(default=default, metadata={"help": help, **kwargs})
+
+
+def require_finite(obj: Any, *names: str, above: float | None = None,
+                   at_least: float | None = None, unit: str = "") -> None:
+    """Raise ValueError naming the first of ``obj``'s fields that is not finite and in range.
+
+    For ``__post_init__`` of settings classes: ``above`` is an exclusive lower bound,
+    ``at_least`` an inclusive one.
+    """
+    for name in names:
+        value = getattr(obj, name)
+        ok = isinstance(value, int | float) and math.isfinite(value)
+        if ok and above is not None:
+            ok = value > above
+        if ok and at_least is not None:
+            ok = value >= at_least
+        if not ok:
+            bound = f" > {above:g}" if above is not None else (
+                f" >= {at_least:g}" if at_least is not None else "")
+            raise ValueError(f"{name} must be finite and{bound}{unit}, got {value}")
 
 
 def _flag(name: str) -> str:

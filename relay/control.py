@@ -30,7 +30,7 @@ import dataclasses
 import math
 from typing import Literal
 
-from relay.config import setting
+from relay.config import require_finite, setting
 from relay.field import Field
 
 __all__ = ["ControlCommand", "ControllerSettings", "HeadingController", "wrap_angle"]
@@ -71,15 +71,9 @@ class ControllerSettings:
         1.0, "stamp gap (s) beyond which the D term restarts (no derivative over gaps)")
 
     def __post_init__(self) -> None:
-        positive = ("linear_speed", "max_angular_speed", "goal_radius_px", "max_dt_s")
-        for name in positive:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {value}")
-        for name in ("kp", "kd", "clearance_slowdown_px"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_finite(self, "linear_speed", "max_angular_speed", "goal_radius_px", "max_dt_s",
+                       above=0)
+        require_finite(self, "kp", "kd", "clearance_slowdown_px", at_least=0)
         if self.kp == 0 and self.kd == 0:
             raise ValueError("kp and kd cannot both be 0")
         if self.image_yaw_sign not in (-1, 1):

@@ -31,7 +31,7 @@ from typing import Final
 import cv2
 import numpy as np
 
-from relay.config import setting
+from relay.config import require_finite, setting
 
 __all__ = [
     "Field",
@@ -86,12 +86,9 @@ class PotentialSettings:
         30.0, "obstacles farther than this (px) exert no repulsion")
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.attractive_weight) and self.attractive_weight > 0):
-            raise ValueError("attractive_weight must be finite and > 0")
-        if not (math.isfinite(self.repulsive_weight) and self.repulsive_weight >= 0):
-            raise ValueError("repulsive_weight must be finite and >= 0")
-        if not (math.isfinite(self.repulsive_cutoff_px) and self.repulsive_cutoff_px > 1):
-            raise ValueError("repulsive_cutoff_px must be finite and > 1 px")
+        require_finite(self, "attractive_weight", above=0)
+        require_finite(self, "repulsive_weight", at_least=0)
+        require_finite(self, "repulsive_cutoff_px", above=1, unit=" px")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,10 +108,8 @@ class GeodesicSettings:
     def __post_init__(self) -> None:
         if self.downscale not in (1, 2, 4, 8):
             raise ValueError("downscale must be 1, 2, 4 or 8")
-        if not (math.isfinite(self.clearance_weight_px) and self.clearance_weight_px >= 0):
-            raise ValueError("clearance_weight_px must be finite and >= 0")
-        if not (math.isfinite(self.clearance_cutoff_px) and self.clearance_cutoff_px > 1):
-            raise ValueError("clearance_cutoff_px must be finite and > 1 px")
+        require_finite(self, "clearance_weight_px", at_least=0)
+        require_finite(self, "clearance_cutoff_px", above=1, unit=" px")
         if not (math.isfinite(self.lookahead_px) and 0 < self.lookahead_px <= 50):
             raise ValueError("lookahead_px must be in (0, 50] px")
 

@@ -348,7 +348,12 @@ class Launcher:
 def main_launch(path: str, *, only: str | None, prefix: str, connect: tuple[str, ...],
                 log_level: str) -> int:
     flow = load_dataflow(path)
-    launcher = Launcher(flow, only=only, prefix=prefix, connect=connect, log_level=log_level)
+    return run_until_signalled(
+        Launcher(flow, only=only, prefix=prefix, connect=connect, log_level=log_level))
+
+
+def run_until_signalled(launcher: Launcher) -> int:
+    """Run ``launcher``; Ctrl-C / SIGTERM stop every process it started."""
     previous = {sig: signal.signal(sig, lambda *_: launcher.request_stop())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
