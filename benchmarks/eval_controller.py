@@ -55,6 +55,7 @@ class Trial:
     start: tuple[float, float, float]  # x, y, theta (m, m, rad)
     start_px: tuple[float, float]
     goal_px: tuple[float, float]
+    around: bool = False  # the straight image line start -> goal crosses an obstacle
 
 
 @dataclass
@@ -102,8 +103,21 @@ def make_trials(world: World, cam: str, mask: np.ndarray, n: int, seed: int,
         if math.dist(t0.center, tg.center) < min_dist_px:
             stats["too_close"] += 1
             continue
-        trials.append(Trial((x, y, th), t0.center, tg.center))
+        trials.append(Trial((x, y, th), t0.center, tg.center,
+                            line_blocked(mask, t0.center, tg.center)))
     return trials, stats
+
+
+def line_blocked(mask: np.ndarray, a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Whether the straight image segment a -> b leaves the mask (a corner or obstacle
+    lies between them, so the robot must go around it)."""
+    n = max(2, math.ceil(2 * math.dist(a, b)))
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    pts = np.rint(np.asarray(a) + t * (np.asarray(b) - np.asarray(a))).astype(int)
+    h, w = mask.shape
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)
+    pts = pts[inside]
+    return bool((mask[pts[:, 1], pts[:, 0]] == 0).any())
 
 
 def _visible_centre(world: World, cam: str, pose: tuple[float, float, float],
@@ -218,7 +232,7 @@ def build_harness(cam: str, fld: str, mask_dir: str, args: argparse.Namespace,
                   world: World) -> OperatorHarness:
     extra = {}
     for name in ("kp", "kd", "linear_speed", "max_angular_speed", "goal_radius_px",
-                 "slowdown_radius_px", "image_yaw_sign"):
+                 "slowdown_radius_px", "image_yaw_sign", "mask_margin_px"):
         value = getattr(args, name)
         if value is not None:
             extra[name] = value
@@ -254,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--goal-radius-px", type=float, default=None)
     ap.add_argument("--slowdown-radius-px", type=float, default=None)
     ap.add_argument("--image-yaw-sign", type=int, default=None, choices=(-1, 1))
+    ap.add_argument("--mask-margin-px", type=float, default=None,
+                    help="controller's mask margin (px), e.g. with --mask floor")
     ap.add_argument("--no-guard", action="store_true", help="the paper's constant-speed law")
     ap.add_argument("--verbose", action="store_true", help="one line per traversal")
     args = ap.parse_args(argv)
@@ -269,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
           f"latency {args.latency:g} s, limit {args.time_limit:g} s, success <= "
           f"{args.success_px:g} px", flush=True)
     rows: dict[tuple[str, str], list[Result]] = {}
+    trial_sets: dict[str, list[Trial]] = {}
     walls: dict[tuple[str, str], float] = {}
     wall0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="eval_controller_") as mask_dir:
@@ -281,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
             trials, tstats = make_trials(world, cam, mask, args.targets, args.seed * 1000 + ci,
                                          args.min_dist_px, args.require_start_in_mask)
             off = sum(not in_mask(mask, t.start_px) for t in trials)
+            trial_sets[cam] = trials
             print(f"camera {cam}: {len(trials)} trials ({off} start centre px off the mask; "
                   f"rejected {tstats})", flush=True)
             for fld in args.fields:
@@ -315,18 +333,24 @@ def main(argv: list[str] | None = None) -> int:
         errs = [r.final_err_px for r in ok]
         mean_e = sum(errs) / len(errs) if errs else float("nan")
         rate = len(ok) / len(res) if res else float("nan")
+        around = [r for r, t in zip(res, trial_sets[name], strict=True) if t.around]
+        around_ok = f"{sum(r.success for r in around)}/{len(around)}"
         return (f"{name:>6} {fld:>9} {len(ok):>3}/{len(res):<3} {100 * rate:6.1f}% "
-                f"{coll:>6} {hit:>9} {mean_t:>9.1f} {mean_e:>8.2f} {wall:>7.1f}")
+                f"{coll:>6} {hit:>9} {mean_t:>9.1f} {mean_e:>8.2f} {around_ok:>7} "
+                f"{wall:>7.1f}")
 
     print()
     print(f"{'camera':>6} {'field':>9} {'ok/n':>7} {'rate':>7} {'contacts':>6} "
-          f"{'runs hit':>9} {'mean t s':>9} {'err px':>8} {'wall s':>7}")
+          f"{'runs hit':>9} {'mean t s':>9} {'err px':>8} {'around':>7} {'wall s':>7}")
     for cam in cams:
         for fld in args.fields:
             print(line(cam, fld, rows[(cam, fld)], walls[(cam, fld)]))
+    trial_sets["total"] = [t for cam in cams for t in trial_sets[cam]]
     for fld in args.fields:
         allres = [r for cam in cams for r in rows[(cam, fld)]]
         print(line("total", fld, allres, sum(walls[(c, fld)] for c in cams)))
+    print("around: traversals whose straight image line from start to goal leaves the mask "
+          "(the robot must go around a corner or obstacle), succeeded/total")
     print(f"wall time {time.perf_counter() - wall0:.1f} s")
     return 0
 

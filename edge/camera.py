@@ -136,6 +136,8 @@ class Camera:
         self.ctx = ctx
         self.key = ctx.keys.frame(self.settings.cam)
         ctx.every(1.0 / self.settings.fps, self.capture)
+        if ctx.bus is not None:  # the camera's own token: the graph follows its availability
+            self.cam_token = ctx.bus.token(ctx.keys.cam_alive(self.settings.cam))
 
     def capture(self) -> tuple[str, Frame] | None:
         if self.ctx.stop_code is not None:

@@ -57,6 +57,7 @@ from relay.messages import (
     SimCameraTruth,
     SimCollision,
     SimDrive,
+    SimPlace,
     SimTruth,
     Status,
 )
@@ -160,6 +161,10 @@ class SimNode:
         else:
             ctx.subscribe(k.cmd_vel(self.settings.robot), CmdVel, self.on_cmd_vel)
         ctx.subscribe(k.status(self.settings.robot), Status, self.on_status)
+        # Scorer/installer only: put the robot somewhere (a sim key, never an operator's).
+        ctx.subscribe(k.sim("robot", self.settings.robot, "place"), SimPlace, self.on_place)
+        if ctx.bus is not None:  # a token per camera: the graph follows each one's availability
+            self.cam_tokens = [ctx.bus.token(k.cam_alive(cam)) for cam in self.cams]
         if self.settings.clock == "fast":
             ctx.reliable_frames = True  # lockstep paces the frames: losing one stalls a tick
             ctx.subscribe(k.detection(), Detection, self.on_detection)
@@ -212,6 +217,17 @@ class SimNode:
             self.control_cam = status.cam or self.control_cam
         else:
             self.await_cmd_from = None
+
+    def on_place(self, key: str, place: SimPlace) -> None:
+        if place.robot != self.settings.robot:
+            raise ValueError(f"place for robot {place.robot!r} on {key}")
+        if not all(math.isfinite(c) for c in (place.x, place.y, place.theta)):
+            raise ValueError(f"place: pose must be finite, got {place}")
+        if not self.world.is_reachable(place.x, place.y):
+            raise ValueError(f"place: ({place.x:.2f}, {place.y:.2f}) m is not reachable floor")
+        self.pending_cmds.clear()  # commands sent before the move do not act after it
+        self.world.place_robot(place.x, place.y, place.theta)
+        self.world.set_command(0.0, 0.0)
 
     def on_detection(self, key: str, det: Detection) -> None:
         self.awaiting.discard((det.cam, det.seq))

@@ -2,11 +2,15 @@
 
 ``relay run controller --robot tb2 --cam 7 [--cam 8 ...] --mask-dir DIR``
 
-For each camera it controls it holds the drivable mask (``DIR/<cam>.png`` with its sidecar,
-as stored by :func:`relay.drivable.save_mask`) and, while it has one, the current target.
-A camera whose mask is missing or corrupt is reported (logged at start, and a goal for it
-fails with the loader's message); the mask is loaded again on the next goal for that camera,
-so masks stored after start are picked up. The other cameras work normally.
+For each camera it controls it holds the drivable mask and, while it has one, the current
+target. Masks come from ``DIR/<cam>.png`` with its sidecar, as stored by
+:func:`relay.drivable.save_mask` (``--masks-from dir``), from the camera-info queryable
+``cam/<cam>/info`` served by ``relay run camera-info`` on the host that stores them
+(``--masks-from query``), or, by default (``auto``), from the directory when it holds the
+camera's mask and from the queryable otherwise. A camera whose mask is missing or corrupt
+is reported (logged at start, and a goal for it fails with the loader's message); the mask
+is loaded again on the next goal for that camera, so masks stored after start are picked
+up. The other cameras work normally.
 
 Targets:
 
@@ -18,11 +22,17 @@ Targets:
   previous camera's controller handed over). When a step is reached and the next step's
   camera is also controlled here, the next step is taken directly; when the next camera
   belongs to another controller this one publishes ``handover`` and stops commanding.
+  With ``--no-follow-plans`` (when ``relay run planner`` relays the robot with one Goal per
+  step) Plans are only announcements and are ignored here;
 * any new Goal or Plan for the robot replaces the current target; if that target was being
   driven a zero command is published first (so a new goal that fails, or one for cameras of
-  another controller, leaves the robot stopped, not running on the last command).
+  another controller, leaves the robot stopped, not running on the last command). The one
+  exception is a planner's hand-over: a Goal ``<traversal>#<step>`` for another camera of
+  the same traversal sends no zero, so the robot does not brake between cameras (the robot
+  edge's watchdog stops it if the next camera's controller never commands).
 
-The field towards the target is built once per target (``--field geodesic`` by default,
+The field towards the target is built once per target pixel and kept (``--field-cache``
+per camera) for the same pixel met again (``--field geodesic`` by default,
 ``--field potential`` for the paper's). On every seen detection of the camera in control it
 runs :class:`relay.control.HeadingController` and publishes a
 :class:`~relay.messages.CmdVel` stamped with the detection's stamp (seq increasing). A
@@ -49,19 +59,21 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from relay import runtime
 from relay.config import setting
 from relay.control import ControllerSettings, HeadingController
-from relay.drivable import DrivableError, load_mask
+from relay.drivable import DrivableError, decode_mask_png, load_mask
 from relay.field import Field, FieldError, make_field
 from relay.keys import check_name
-from relay.messages import CmdVel, Detection, Goal, Plan, Status
+from relay.messages import CameraInfo, CmdVel, Detection, Goal, Plan, Status
 
 log = logging.getLogger("relay.controller")
 _CTRL = ControllerSettings()
 FIELD_KINDS = ("geodesic", "potential")
+MASK_SOURCES = ("auto", "dir", "query")
 
 
 @dataclass(frozen=True)
@@ -69,6 +81,10 @@ class ControllerOperatorSettings:
     robot: str = setting("tb2", "robot id whose goals and plans it serves")
     cam: tuple[str, ...] = setting((), "camera id(s) it controls; repeat --cam or list them")
     mask_dir: str = setting("masks", "directory holding <cam>.png drivable masks (+ sidecars)")
+    masks_from: str = setting(
+        "auto", "where masks come from: dir (mask_dir), query (the camera-info queryable) "
+                "or auto (mask_dir when it holds the camera's mask, else the queryable)")
+    query_timeout_s: float = setting(2.0, "wait this long for a camera-info reply (s)")
     field: str = setting("geodesic", "navigation field: geodesic (no local minima) or "
                                      "potential (the paper's)")
     lost_timeout_s: float = setting(
@@ -88,6 +104,15 @@ class ControllerOperatorSettings:
     image_yaw_sign: int = setting(
         _CTRL.image_yaw_sign, "-1 for a camera looking down with v down, +1 if mirrored")
     guard: bool = setting(_CTRL.guard, "slow-down guards on (off = the paper's law)")
+    follow_plans: bool = setting(
+        True, "drive Plans by itself (no planner running); off when a planner relays the "
+              "robot with one Goal per step, so Plans are only announcements")
+    field_cache: int = setting(8, "fields kept per camera for targets met again (count)")
+    mask_margin_px: float = setting(
+        0.0, "keep the detected centre this far (px) inside the stored mask: 0 for a mask of "
+             "where the robot centre may stand; for a mask of the visible floor, about the "
+             "robot's half-width in px plus the 5-10 px between the detected top-of-base "
+             "centre and the floor point under it")
 
     def __post_init__(self) -> None:
         check_name(self.robot, "robot id")
@@ -95,12 +120,19 @@ class ControllerOperatorSettings:
             check_name(cam, "camera id")
         if len(set(self.cam)) != len(self.cam):
             raise ValueError(f"cam: cameras listed twice in {self.cam}")
-        if not self.mask_dir:
+        if self.masks_from not in MASK_SOURCES:
+            raise ValueError(f"masks_from must be one of {', '.join(MASK_SOURCES)}, "
+                             f"got {self.masks_from!r}")
+        if not self.mask_dir and self.masks_from == "dir":
             raise ValueError("mask_dir must be set")
         if self.field not in FIELD_KINDS:
             raise ValueError(f"field must be one of {', '.join(FIELD_KINDS)}, "
                              f"got {self.field!r}")
-        for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s"):
+        if not (math.isfinite(self.mask_margin_px) and 0 <= self.mask_margin_px <= 100):
+            raise ValueError(f"mask_margin_px must be in [0, 100] px, got {self.mask_margin_px}")
+        if not 0 <= self.field_cache <= 256:
+            raise ValueError(f"field_cache must be in [0, 256], got {self.field_cache}")
+        for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s", "query_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0 s, got {value}")
@@ -139,6 +171,8 @@ class CameraState:
     mask: np.ndarray | None = None
     error: str = ""
     controller: HeadingController = field(default_factory=HeadingController)
+    #: (u, v) of the target -> its field, newest last; emptied when the mask changes
+    fields: dict[tuple[float, float], Field] = field(default_factory=dict)
 
 
 class Controller:
@@ -158,32 +192,64 @@ class Controller:
         s = self.settings
         if not s.cam:
             ctx.log.warning("no --cam given: this controller controls no camera")
-        elif not Path(s.mask_dir).is_dir():
+        elif s.masks_from == "dir" and not Path(s.mask_dir).is_dir():
             ctx.log.warning("mask directory %s does not exist: no camera controllable yet "
                             "(masks are looked for again on each goal)", s.mask_dir)
         for cam in s.cam:
             state = CameraState(cam, controller=HeadingController(s.controller_settings()))
             self.cams[cam] = state
-            if Path(s.mask_dir).is_dir():
-                self._load(state)
-            else:
-                state.error = f"mask directory {s.mask_dir} does not exist"
+            self._load(state)
             ctx.subscribe(ctx.keys.detection(cam), Detection, self.on_detection)
         ctx.subscribe(ctx.keys.goal(s.robot), Goal, self.on_goal)
         ctx.subscribe(ctx.keys.plan(s.robot), Plan, self.on_plan)
         ctx.every(s.check_period_s, self.check_lost)
 
     def _load(self, state: CameraState) -> bool:
+        s = self.settings
+        path = Path(s.mask_dir) / f"{state.cam}.png" if s.mask_dir else None
+        use_dir = s.masks_from == "dir" or (
+            s.masks_from == "auto" and path is not None and path.is_file())
         try:
-            state.mask, _meta = load_mask(Path(self.settings.mask_dir) / f"{state.cam}.png")
+            if use_dir:
+                assert path is not None
+                if not path.parent.is_dir():
+                    raise DrivableError(f"mask directory {s.mask_dir} does not exist")
+                state.mask, _meta = load_mask(path)
+                source = str(path)
+            else:
+                state.mask = self._query_mask(state.cam)
+                source = self.ctx.keys.info(state.cam)
         except DrivableError as exc:
             state.mask, state.error = None, str(exc)
+            state.fields.clear()
             self.ctx.log.warning("camera %s is not controllable: %s", state.cam, exc)
             return False
         state.error = ""
-        self.ctx.log.info("camera %s: drivable mask %dx%d loaded", state.cam,
-                          state.mask.shape[1], state.mask.shape[0])
+        state.fields.clear()
+        self.ctx.log.info("camera %s: drivable mask %dx%d loaded from %s", state.cam,
+                          state.mask.shape[1], state.mask.shape[0], source)
         return True
+
+    def _query_mask(self, cam: str) -> np.ndarray:
+        """The mask camera-info serves for ``cam``; DrivableError if none or a bad one."""
+        key = self.ctx.keys.info(cam)
+        hint = "" if self.settings.masks_from == "query" else \
+            f" and {self.settings.mask_dir}/{cam}.png does not exist"
+        if self.ctx.bus is None:
+            raise DrivableError(f"no network to query {key}{hint}")
+        replies = [info for k, info in self.ctx.query(key, CameraInfo,
+                                                      self.settings.query_timeout_s)
+                   if isinstance(info, CameraInfo) and info.cam == cam]
+        if not replies:
+            raise DrivableError(f"no CameraInfo reply on {key} within "
+                                f"{self.settings.query_timeout_s:g} s (is `relay run "
+                                f"camera-info` serving this camera's mask?){hint}")
+        info = replies[0]
+        mask = decode_mask_png(info.drivable_png)
+        if mask.shape != (info.height, info.width):
+            raise DrivableError(f"CameraInfo of camera {cam} says {info.width}x{info.height} "
+                                f"but its mask is {mask.shape[1]}x{mask.shape[0]}")
+        return mask
 
     # --- helpers ----------------------------------------------------------------------------
     def _status(self, state: str, stamp_ns: int, *, goal_id: str = "", cam: str = "",
@@ -211,7 +277,7 @@ class Controller:
                                  steps=steps, detail=f"camera {cam} has no drivable mask: "
                                                      f"{state.error}")]
         try:
-            fld = make_field(self.settings.field, state.mask, (u, v))
+            fld = self._field(state, u, v)
         except FieldError as exc:
             return [self._status("failed", stamp_ns, goal_id=goal_id, cam=cam, step=step,
                                  steps=steps, detail=f"bad target in camera {cam}: {exc}")]
@@ -222,6 +288,32 @@ class Controller:
             return []
         return [self._target_status(self.target, "driving", stamp_ns)]
 
+    def _field(self, state: CameraState, u: float, v: float) -> Field:
+        """The field towards (u, v), built once per target: a Plan and the planner's step
+        Goal for the same pixel, or a target met again, reuse it (~10-30 ms each)."""
+        key = (round(u, 2), round(v, 2))
+        fld = state.fields.pop(key, None)
+        if fld is None:
+            assert state.mask is not None
+            fld = make_field(self.settings.field, self._planning_mask(state.mask, u, v), (u, v))
+        if self.settings.field_cache > 0:
+            state.fields[key] = fld  # newest last
+            while len(state.fields) > self.settings.field_cache:
+                state.fields.pop(next(iter(state.fields)))
+        return fld
+
+    def _planning_mask(self, mask: np.ndarray, u: float, v: float) -> np.ndarray:
+        """The stored mask eroded by ``mask_margin_px``, except around the goal: a target
+        near a wall (a handover point, say) stays reachable from the eroded region."""
+        margin = self.settings.mask_margin_px
+        if margin <= 0:
+            return mask
+        size = 2 * math.ceil(margin) + 1
+        eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+        near_goal = np.zeros_like(mask)
+        cv2.circle(near_goal, (round(u), round(v)), math.ceil(2 * margin), 255, -1)
+        return np.where((eroded > 0) | ((near_goal > 0) & (mask > 0)), mask, 0).astype(np.uint8)
+
     def _finish(self, state: str, stamp_ns: int, detail: str = "") -> list:
         t = self.target
         assert t is not None
@@ -230,23 +322,29 @@ class Controller:
                 self._target_status(t, state, stamp_ns, detail)]
 
     # --- targets ----------------------------------------------------------------------------
-    def _drop(self, stamp_ns: int) -> list:
-        """Forget the current target; a zero command if it was driving (superseded)."""
+    def _drop(self, stamp_ns: int, handed_over: bool = False) -> list:
+        """Forget the current target; a zero command if it was driving (superseded), except
+        when the same traversal hands over to another camera: the next camera's controller
+        commands on its next detection, and a zero in between only brakes the robot (the
+        robot edge's watchdog still stops it if no command follows)."""
         t, self.target = self.target, None
-        if t is None or not t.active:
+        if t is None or not t.active or handed_over:
             return []
         return [self._cmd(0.0, 0.0, max(stamp_ns, t.last_stamp), t.cam)]
 
     def on_goal(self, key: str, goal: Goal):
         if goal.robot != self.settings.robot:
             return None
-        out = self._drop(goal.stamp_ns)
+        t = self.target
+        out = self._drop(goal.stamp_ns, handed_over=t is not None and goal.cam != t.cam
+                         and bool(goal.cam) and _traversal(goal.goal_id) is not None
+                         and _traversal(goal.goal_id) == _traversal(t.goal_id))
         if goal.cam not in self.cams:
             return out  # another camera's controller drives now
         return out + self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns)
 
     def on_plan(self, key: str, plan: Plan):
-        if plan.robot != self.settings.robot:
+        if plan.robot != self.settings.robot or not self.settings.follow_plans:
             return None
         out = self._drop(plan.stamp_ns)
         index = next((i for i, s in enumerate(plan.steps) if s.cam in self.cams), None)
@@ -334,6 +432,12 @@ class Controller:
                                  self.settings.wall_timeout_s)
             return self._finish("failed", t.last_stamp, "lost")
         return None
+
+
+def _traversal(goal_id: str) -> str | None:
+    """The traversal a planner's step goal belongs to (``<traversal>#<step>``), else None."""
+    head, sep, _step = goal_id.partition("#")
+    return head if sep and head else None
 
 
 def _merge_repeated(argv: list[str], flag: str) -> list[str]:

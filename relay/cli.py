@@ -6,6 +6,9 @@
     relay status                          processes alive on the network, with counters
     relay graph [--edge A B]              the learned handover graph, as JSON
     relay demo                            the smoke dataflow end to end
+    relay install STEP ...                learn per-camera detectors (``relay install -h``)
+    relay traverse ROBOT CAM U V [--wait] send a traversal goal to the planner, follow it
+    relay experiment [--scenario S]       the paper's experiment on the learned system
 
 Every failure a user can cause (bad flag, unreachable router, unknown name, bad file) ends in
 one line on stderr and a non-zero exit.
@@ -87,6 +90,14 @@ def cmd_graph(args: argparse.Namespace) -> int:
     from relay.keys import Keys
     from relay.messages import CameraGraph, DecodeError, HandoverEdge
 
+    if args.edge and args.export:
+        print("relay graph: error: --export writes the whole graph; drop --edge",
+              file=sys.stderr)
+        return 2
+    if args.export and args.export[0] not in ("graphml", "json"):
+        print(f"relay graph: error: --export format must be graphml or json, got "
+              f"{args.export[0]!r}", file=sys.stderr)
+        return 2
     keys = Keys(args.prefix)
     selector = keys.graph_edge(*args.edge) if args.edge else keys.graph()
     bus = _open_bus(args, "graph")
@@ -104,11 +115,28 @@ def cmd_graph(args: argparse.Namespace) -> int:
             HandoverEdge(**{k: tuple(v) if isinstance(v, list) else v for k, v in body.items()})
             print(json.dumps(body, indent=2, sort_keys=True))
         else:
-            print(CameraGraph.from_json(payload).to_json())
+            graph = CameraGraph.from_json(payload)
+            if not args.export:
+                print(graph.to_json())
     except (DecodeError, ValueError, TypeError) as exc:
         print(f"relay graph: error: the graph service sent an invalid graph: {exc}",
               file=sys.stderr)
         return 1
+    if args.export:
+        return _export_graph(graph, *args.export)
+    return 0
+
+
+def _export_graph(graph, fmt: str, path: str) -> int:
+    from relay.atomic import write_atomic
+    from relay.camgraph import export_bytes
+
+    try:
+        write_atomic(path, export_bytes(graph, fmt))
+    except (OSError, ValueError) as exc:
+        print(f"relay graph: error: cannot write {path}: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {fmt} graph ({len(graph.nodes)} cameras, {len(graph.edges)} edges) to {path}")
     return 0
 
 
@@ -179,8 +207,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     graph = sub.add_parser("graph", parents=[net], help="print the handover graph")
     graph.add_argument("--edge", nargs=2, metavar=("SRC", "DST"), help="one edge only")
+    graph.add_argument("--export", nargs=2, metavar=("graphml|json", "FILE"),
+                       help="write the whole graph to FILE instead of printing it")
     graph.add_argument("--timeout", type=float, default=2.0, help="query timeout (s)")
 
+    sub.add_parser("install", help="learn per-camera detectors (see relay install -h)",
+                   add_help=False)
+    sub.add_parser("traverse", help="send a traversal goal to the planner (see relay "
+                                    "traverse -h)", add_help=False)
+    sub.add_parser("experiment", help="install, learn the graph, run the paper's experiment "
+                                      "(see relay experiment -h)", add_help=False)
     demo = sub.add_parser("demo", help="run the demo dataflow end to end")
     demo.add_argument("--listen", help="router endpoint (default: a free loopback port)")
     demo.add_argument("--prefix", default=os.environ.get("RELAY_PREFIX", "relay"))
@@ -194,6 +230,18 @@ def main(argv: list[str] | None = None) -> int:
     from relay.config import ConfigError
 
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "install":  # installer tooling, with its own parser
+        from relay.install import main as install_main
+
+        return install_main(argv[1:])
+    if argv and argv[0] == "traverse":  # with its own parser and network flags
+        from relay.traverse import main as traverse_main
+
+        return traverse_main(argv[1:])
+    if argv and argv[0] == "experiment":  # with its own parser
+        from relay.experiment_run import main as experiment_main
+
+        return experiment_main(argv[1:])
     parser = build_parser()
     # `router` and `run` hand their remaining flags to the process's own parser (its --help).
     if argv and argv[0] in ("router", "run"):

@@ -7,10 +7,17 @@ shading of lighting gradients, ambient occlusion and vignetting) and brightness 
 a smooth polynomial fit over the floor grown so far. It grows the prompt's connected region
 of pixels close to that model, refitting a few times, bridging thin dark lines (grout,
 plank seams) for connectivity. Pixels far from the model seed "obstacle", and a marker
-watershed places the boundary in the ambiguous band between on the strongest edge. Thin
-dark lines are closed away first; the median of several frames suppresses sensor noise and
-a robot that moves between them. Specks are opened away, the component holding the prompt
-is kept and small holes are filled.
+watershed places the boundary in the ambiguous band between on the strongest edge. Floor
+darkened by contact shading (ambient occlusion next to walls and furniture) keeps its
+chromaticity and is grown into as floor. Thin dark lines are closed away first; the median
+of several frames suppresses sensor noise and a robot that moves between them. Specks are
+opened away, the component holding the prompt is kept and small holes are filled.
+
+One surface is followed per prompt, so another room's floor seen through a doorway (other
+colour and texture) is found by a second step, :func:`_openings`: regions grown just outside
+the floor are added where they meet it without contact shading on either side, beyond it
+and away from the image border (a threshold, not a wall or an object standing on the floor).
+Several prompts (one per floor surface) can also be given; the mask is their union.
 
 Masks are HxW uint8, 255 = drivable, 0 = obstacle. Pixels: u right, v down, (u, v) order.
 :class:`SamBackend` uses ``segment_anything`` with a checkpoint the user supplies; it never
@@ -19,6 +26,7 @@ downloads anything.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -34,6 +42,7 @@ from relay.atomic import write_atomic
 
 MASK_FORMAT = "robot-relay/drivable"
 MASK_VERSION = 1
+FURTHER_SEED_RADIUS_PX = 6  # px, seed disk of prompts after the first (see segment_drivable)
 
 
 class DrivableError(ValueError):
@@ -52,12 +61,18 @@ class DrivableSettings:
     core_k: float = 2.5  # floor spreads: a pixel this close to the floor model seeds floor
     background_k: float = 4.0  # floor spreads: a pixel this far from it seeds obstacle
     dark_frac: float = 0.45  # share: a pixel this much darker than the floor fit is obstacle
+    shade_frac: float = 0.35  # share: floor-coloured pixels up to this much darker are floor
     bridge_px: int = 9  # px, dark lines thinner than this do not split the floor
     iterations: int = 4  # refits of the floor model on the region grown so far
     refine_px: int = 4  # px, band around the grown boundary that the watershed may move
     open_px: int = 5  # px, opening kernel removing specks and one-pixel bridges
     max_hole_frac: float = 0.01  # share of the image: holes smaller than this are filled
     min_area_frac: float = 0.02  # share of the image: a smaller region means a bad prompt
+    # Openings (floor of another room through a doorway, see _openings); 0 = off.
+    opening_max_frac: float = 0.3  # share of the prompt's region: larger candidates are walls
+    opening_shade: float = 0.9  # floor beside an opening keeps this share of its brightness
+    opening_band: float = 0.9  # a candidate's edge at the opening keeps this share
+    opening_min_px: int = 20  # px of a candidate within 3 px of the floor: a real interface
 
     def __post_init__(self) -> None:
         for name in ("line_px", "blur_px", "seed_radius_px", "refine_px", "open_px",
@@ -71,7 +86,13 @@ class DrivableSettings:
         for name in ("light_sigma_min", "chroma_sigma_min", "core_k", "background_k"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
-        for name in ("max_hole_frac", "min_area_frac", "dark_frac"):
+        if self.opening_min_px < 1:
+            raise ValueError(f"opening_min_px: must be >= 1, got {self.opening_min_px}")
+        for name in ("opening_shade", "opening_band"):
+            if not 0 < getattr(self, name) <= 1.5:
+                raise ValueError(f"{name}: must be in (0, 1.5], got {getattr(self, name)!r}")
+        for name in ("max_hole_frac", "min_area_frac", "dark_frac", "opening_max_frac",
+                     "shade_frac"):
             if not 0 <= getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be in [0, 1), got {getattr(self, name)!r}")
 
@@ -163,8 +184,12 @@ class RegionGrowBackend:
             ref = np.median(ab[sel], axis=0)
             sd_ab = np.maximum(np.median(np.abs(ab[sel] - ref), axis=0) * 1.4826,
                                s.chroma_sigma_min)
-            dist = np.maximum(np.abs(resid) / sd_l, (np.abs(ab - ref) / sd_ab).max(axis=2))
-            core = np.where(dist <= s.core_k, 255, 0).astype(np.uint8)
+            chroma = (np.abs(ab - ref) / sd_ab).max(axis=2)
+            dist = np.maximum(np.abs(resid) / sd_l, chroma)
+            # Contact shading (ambient occlusion next to walls and furniture) darkens the
+            # floor without changing its chromaticity: such pixels are floor too.
+            shaded = (chroma <= s.core_k) & (resid < 0) & (light >= fit * (1 - s.shade_frac))
+            core = np.where((dist <= s.core_k) | shaded, 255, 0).astype(np.uint8)
             core = cv2.morphologyEx(core, cv2.MORPH_OPEN, _disk(1))
             # Bridge thin dark lines (wide grout near the camera) for connectivity only.
             linked = _component_at(cv2.morphologyEx(core, cv2.MORPH_CLOSE,
@@ -251,35 +276,145 @@ def _component_at(mask: np.ndarray, pu: int, pv: int) -> np.ndarray:
     return np.where(labels == lab, 255, 0).astype(np.uint8)
 
 
+def _openings(img: np.ndarray, floor: np.ndarray, s: DrivableSettings) -> np.ndarray:
+    """Floor of other rooms seen through openings of the prompt's region ``floor``.
+
+    A region grower follows one floor surface; another room's floor beyond a doorway has
+    another colour and texture. What tells it from a wall or a piece of furniture beside
+    the floor is contact shading: anything standing on the floor darkens the floor next to
+    it (ambient occlusion) and has a dark base (skirting, plinth), while floor continuing
+    through an opening has neither. Candidates are grown (same backend, small seed) from
+    points 8 px outside the region where the floor's edge is not darkened; one is kept when
+    it touches the region along at least ``opening_min_px`` px and at least its own width
+    (a threshold, not a corner) without a darker band on
+    either side (``opening_shade`` on the floor side, ``opening_band`` on its own), lies
+    beyond the interface (its centroid 10 px or more above it in the image, as farther floor
+    is for a camera looking down at it), does not reach the image border (walls and the
+    ceiling do) and is smaller than ``opening_max_frac`` of the region. Returns the union of
+    the kept candidates.
+    """
+    h, w = floor.shape
+    out = np.zeros((h, w), np.uint8)
+    if s.opening_max_frac <= 0:
+        return out
+    s_close = _disk(s.line_px // 2) if s.line_px > 1 else np.ones((1, 1), np.uint8)
+    light = cv2.medianBlur(cv2.morphologyEx(img, cv2.MORPH_CLOSE, s_close), 5) \
+        .astype(np.float32).mean(axis=2)
+    inside = floor > 0
+    to_floor = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5)
+    in_floor = cv2.distanceTransform(np.pad(inside.astype(np.uint8), 1), cv2.DIST_L2,
+                                     5)[1:-1, 1:-1]
+    # Brightness relative to a smooth fit over the floor's interior: lighting gradients and
+    # vignetting cancel, contact shading at the floor's edge remains.
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    fit = _fit_smooth(light, uu / w - 0.5, vv / h - 0.5, inside & (in_floor > 6))
+    rel = light / np.maximum(fit, 1.0)
+    edge = inside & (in_floor <= 4)
+
+    def local_mean(values: np.ndarray, sel: np.ndarray, k: int) -> np.ndarray:
+        num = cv2.blur(np.where(sel, values, 0).astype(np.float32), (k, k))
+        return num / np.maximum(cv2.blur(sel.astype(np.float32), (k, k)), 1e-6)
+
+    shade = local_mean(rel, edge, 31)  # floor-side shading near each seed
+    ring = (to_floor > 7) & (to_floor <= 8)
+    ys, xs = np.nonzero(ring & (shade >= s.opening_shade))
+    if not len(ys):
+        return out
+    grower = RegionGrowBackend(dataclasses.replace(s, seed_radius_px=5))
+    covered = inside.copy()
+    max_area = s.opening_max_frac * np.count_nonzero(inside)
+    near_floor = to_floor <= 4
+    for i in np.random.default_rng(0).permutation(len(ys)):  # fixed order: deterministic
+        y, x = int(ys[i]), int(xs[i])
+        if covered[y, x]:
+            continue
+        covered[max(y - 4, 0):y + 5, max(x - 4, 0):x + 5] = True
+        try:
+            grown = grower.segment(img, (float(x), float(y)))
+        except DrivableError:
+            continue
+        cand = _component_at(np.where(inside, 0, grown).astype(np.uint8), x, y) > 0
+        if not cand.any():
+            continue
+        covered |= cand
+        area = int(np.count_nonzero(cand))
+        interface = cand & near_floor
+        cols = np.flatnonzero(cand.any(axis=0))
+        if area > max_area or np.count_nonzero(interface) < max(
+                s.opening_min_px, cols[-1] - cols[0] + 1):
+            continue  # too big for a doorway, or touching the floor at a corner only
+        if cand[:3].any() or cand[-3:].any() or cand[:, :3].any() or cand[:, -3:].any():
+            continue  # reaches the image border: a wall, the ceiling, a big object
+        if np.nonzero(cand)[0].mean() > np.nonzero(interface)[0].mean() - 10:
+            continue  # not beyond the interface (the face of something on the floor)
+        to_cand = cv2.distanceTransform((~cand).astype(np.uint8), cv2.DIST_L2, 5)
+        floor_side = float(np.median(rel[inside & (to_cand <= 4)]))
+        far = cand & (to_floor > 8) & (to_floor < 24)
+        own_side = (np.median(light[interface])
+                    / max(float(np.median(light[far] if far.any() else light[cand])), 1.0))
+        if floor_side >= s.opening_shade and own_side >= s.opening_band:
+            out[cand] = 255
+    return out
+
+
+def _prompt_list(prompt_uv: Sequence[float] | Sequence[Sequence[float]]) -> list[Sequence[float]]:
+    """One (u, v) prompt or a sequence of them, as a list of (u, v)."""
+    try:
+        many = len(prompt_uv) > 0 and all(hasattr(p, "__len__") for p in prompt_uv)  # type: ignore[arg-type]
+    except TypeError:
+        raise DrivableError(f"prompt must be (u, v) pixels, got {prompt_uv!r}") from None
+    return list(prompt_uv) if many else [prompt_uv]  # type: ignore[list-item]
+
+
 def segment_drivable(image_bgr: np.ndarray | Sequence[np.ndarray],
-                     prompt_uv: tuple[float, float],
+                     prompt_uv: Sequence[float] | Sequence[Sequence[float]],
                      settings: DrivableSettings | None = None,
                      backend: Backend | None = None) -> np.ndarray:
-    """Drivable mask (HxW uint8, 255 = drivable) of one camera from one prompt pixel.
+    """Drivable mask (HxW uint8, 255 = drivable) of one camera from its prompt pixel(s).
 
     ``image_bgr`` is one BGR uint8 frame or several frames of the same view (their median
-    is used). The result is the one 8-connected region that contains the prompt, with holes
-    smaller than ``max_hole_frac`` of the image filled. Raises :class:`DrivableError` for
-    a prompt outside the image, or one whose region is smaller than ``min_area_frac`` of the
-    image (a prompt on an obstacle or on an edge).
+    is used). ``prompt_uv`` is one (u, v) pixel on the floor, or several (one per floor
+    surface the camera sees, e.g. another room's floor through a doorway: a region grower
+    follows one surface); the mask is the union of their regions. Each region is the one
+    8-connected region that contains its prompt, with holes smaller than ``max_hole_frac``
+    of the image filled. Raises :class:`DrivableError` for a prompt outside the image, or
+    one whose region is smaller than ``min_area_frac`` of the image (a tenth of it for a
+    further prompt: a prompt on an obstacle or on an edge).
     """
     s = settings or DrivableSettings()
     img = _frames(image_bgr)
     h, w = img.shape[:2]
-    pu, pv = _prompt_px(prompt_uv, w, h)
     be = backend or RegionGrowBackend(s)
-    raw = be.segment(img, (float(pu), float(pv)))
-    if raw.shape != (h, w):
-        raise DrivableError(f"backend {be.name} returned a {raw.shape} mask for a {w}x{h} image")
-    if raw[pv, pu] == 0:
-        raise DrivableError(f"prompt ({pu}, {pv}) is not inside the region backend "
-                            f"{be.name} found; is it on the floor?")
-    mask = _fill_holes(_component_at(raw, pu, pv), s.max_hole_frac)
-    area = int(np.count_nonzero(mask))
-    if area < s.min_area_frac * h * w:
-        raise DrivableError(f"region grown from prompt ({pu}, {pv}) covers only {area} px "
-                            f"({100 * area / (h * w):.2f}% of the image, below "
-                            f"{100 * s.min_area_frac:.1f}%); is the prompt on an obstacle?")
+    mask = np.zeros((h, w), np.uint8)
+    for index, prompt in enumerate(_prompt_list(prompt_uv)):
+        pu, pv = _prompt_px(prompt, w, h)
+        if mask[pv, pu]:
+            continue  # already inside the region of an earlier prompt
+        # A further prompt usually marks a small patch (floor through a doorway): a seed
+        # disk as large as the first one's would take in the walls around it.
+        seg = be if index == 0 or not isinstance(be, RegionGrowBackend) else \
+            RegionGrowBackend(dataclasses.replace(be.settings, seed_radius_px=min(
+                be.settings.seed_radius_px, FURTHER_SEED_RADIUS_PX)))
+        raw = seg.segment(img, (float(pu), float(pv)))
+        if raw.shape != (h, w):
+            raise DrivableError(f"backend {be.name} returned a {raw.shape} mask for a "
+                                f"{w}x{h} image")
+        if raw[pv, pu] == 0:
+            raise DrivableError(f"prompt ({pu}, {pv}) is not inside the region backend "
+                                f"{be.name} found; is it on the floor?")
+        region = _fill_holes(_component_at(raw, pu, pv), s.max_hole_frac)
+        area = int(np.count_nonzero(region))
+        # A further prompt may mark a small patch (floor seen through a doorway).
+        min_frac = s.min_area_frac if index == 0 else s.min_area_frac / 10
+        if area < min_frac * h * w:
+            raise DrivableError(f"region grown from prompt ({pu}, {pv}) covers only {area} "
+                                f"px ({100 * area / (h * w):.2f}% of the image, below "
+                                f"{100 * min_frac:.1f}%); is the prompt on an "
+                                "obstacle?")
+        mask |= region
+    if isinstance(be, RegionGrowBackend):
+        mask |= _openings(img, mask, be.settings)
+        mask = _fill_holes(mask, s.max_hole_frac)
     return mask
 
 

@@ -53,6 +53,7 @@ _GOAL_EPS_PX: Final = 0.5  # closer than this the descent direction is undefined
 _SEED_CELLS: Final = 2.5  # goal neighbourhood seeded / steered straight, in solver cells
 _RTOL: Final = 1e-3  # solver stops once a sweep improves no value by more than 0.1 %
 _BIG: Final = 1e8  # stands in for an infinite edge cost inside prefix sums (see _sweep)
+_WINDOW_CELLS: Final = 8  # half-size (solver cells) of the exact solve around the goal
 
 
 class FieldError(ValueError):
@@ -336,7 +337,8 @@ def _shift(arr: np.ndarray, dr: int, dc: int, fill: float) -> np.ndarray:
 
 
 def _geodesic(cost: np.ndarray, seed: np.ndarray, max_sweeps: int = 100,
-              tol: float = 1e-6, rtol: float = 0.0) -> np.ndarray:
+              tol: float = 1e-6, rtol: float = 0.0,
+              blocked: list[np.ndarray] | None = None) -> np.ndarray:
     """Minimum travel cost from the seeded cells over a 16-connected grid.
 
     ``cost`` (cost per cell length, inf = obstacle), ``seed`` (initial values, inf where
@@ -345,31 +347,39 @@ def _geodesic(cost: np.ndarray, seed: np.ndarray, max_sweeps: int = 100,
     ``d_i = C_i + min_{j<=i}(d_j - C_j)`` is one ``minimum.accumulate``. Sweeps repeat until
     nothing changes (a path that turns k times settles in about k sweeps). Blocked edges
     carry ``_BIG`` rather than inf so prefix sums stay finite; anything >= ``_BIG / 2``
-    crossed a blocked edge and is reset to inf.
+    crossed a blocked edge and is reset to inf. ``blocked`` (one bool array per step of
+    ``_STEPS``, True at the step's end cell) replaces the crossed-cell rule when given.
     """
     h, w = cost.shape
     cost = cost.astype(np.float64)  # prefix sums reach ~1e12: float32 would lose the costs
     d = seed.ravel().astype(np.float64)
     lines = []
     top = 0.0
-    for (a, b), crossed in _STEPS:
+    free = np.isfinite(cost).ravel()
+    for i, ((a, b), crossed) in enumerate(_STEPS):
         edge = 0.5 * (cost + _shift(cost, a, b, np.inf)) * math.hypot(a, b)
-        for dr, dc in crossed:
-            edge = np.where(np.isinf(_shift(cost, -dr, -dc, np.inf)), np.inf, edge)
+        if blocked is not None:
+            edge = np.where(blocked[i], np.inf, edge)
+        else:
+            for dr, dc in crossed:
+                edge = np.where(np.isinf(_shift(cost, -dr, -dc, np.inf)), np.inf, edge)
         order = _line_order(h, w, a, b)
         # All lines of one direction back to back: the first cell of each line has no
         # predecessor (edge = _BIG), so one 1-D scan relaxes every line at once.
-        # Edges between two obstacle cells cost 0: entering and leaving an obstacle run
-        # already costs _BIG each, and fewer _BIG terms keep the prefix sums small.
-        both = np.isinf(cost) & np.isinf(_shift(cost, a, b, 0.0))
-        edge = np.where(both, 0.0, np.where(np.isinf(edge), _BIG, edge))
+        # Obstacle cells are left out of the scan: the free cell after an obstacle run has
+        # an edge from an obstacle (_BIG), which keeps the runs apart, and the scan costs
+        # only the free cells.
+        order = order[free[order]]
+        edge = np.where(np.isinf(edge), _BIG, edge)
         csum = np.cumsum(edge.ravel()[order])
         lines.append((order, csum))
         top = max(top, float(csum[-1]))
     # Prefix sums make last-bit noise of their magnitude: stop once no cell improves by
     # more than that (or tol).
     tol = max(tol, 8.0 * float(np.finfo(np.float64).eps) * top)
-    g, f, before = np.empty_like(d), np.empty_like(d), np.empty_like(d)
+    n_free = int(np.count_nonzero(free))
+    g, f = np.empty(n_free), np.empty(n_free)
+    before, change = np.empty_like(d), np.empty_like(d)
     for _ in range(max_sweeps):
         before[:] = d
         for order, csum in lines:  # preallocated buffers: this loop is the whole cost
@@ -385,13 +395,43 @@ def _geodesic(cost: np.ndarray, seed: np.ndarray, max_sweeps: int = 100,
             np.minimum(g, f, out=g)
             d[order] = g
         # Converged when no cell improved by more than tol or rtol of its value.
-        np.subtract(before, d, out=f)
-        with np.errstate(invalid="ignore"):
-            if not (f > np.maximum(tol, rtol * d)).any():
+        with np.errstate(invalid="ignore"):  # inf - inf where nothing reached yet
+            np.subtract(before, d, out=change)
+            if not (change > np.maximum(tol, rtol * d)).any():
                 break
     out = d.reshape(h, w)
     out[out >= _BIG / 2] = np.inf
     return out
+
+
+def _coarse_graph(component: np.ndarray, s: int, hc: int,
+                  wc: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Free cells and blocked steps of the ``s`` px solver grid (see GeodesicField._solve).
+
+    Cell (r, c) has its centre at pixel ``(s*c + (s-1)/2, s*r + (s-1)/2)``; a step of
+    ``_STEPS`` is blocked when a point of the segment between the two centres, sampled
+    every half pixel, lies on an obstacle pixel or outside the image. Every sample is at a
+    fixed pixel offset from its cell, so each is one strided slice of the padded mask.
+    """
+    pad = 2 * s + 1
+    h, w = component.shape
+    obstacle = np.ones((hc * s + 2 * pad, wc * s + 2 * pad), bool)
+    obstacle[pad:pad + h, pad:pad + w] = component == 0
+
+    def at(dr: int, dc: int) -> np.ndarray:
+        r0, c0 = pad + dr, pad + dc
+        return obstacle[r0:r0 + s * hc:s, c0:c0 + s * wc:s]
+
+    half = s // 2  # the central pixel: floor(centre + 0.5)
+    cfree = ~at(half, half)
+    blocked = []
+    for (a, b), _ in _STEPS:
+        n = math.ceil(2 * s * math.hypot(a, b)) + 1
+        hit = np.zeros((hc, wc), bool)
+        for t in np.linspace(0.0, 1.0, n):
+            hit |= at(math.floor(s / 2 - a * s * t), math.floor(s / 2 - b * s * t))
+        blocked.append(hit)
+    return cfree, blocked
 
 
 # ------------------------------------------------------------------------- geodesic field
@@ -400,20 +440,27 @@ def _geodesic(cost: np.ndarray, seed: np.ndarray, max_sweeps: int = 100,
 class GeodesicField(Field):
     """Minimum travel cost to the goal inside the drivable region (no local minima).
 
-    Solved on a grid of ``downscale`` px cells: a cell is free only if all its pixels are
-    (so coarse paths never cross an obstacle), its cost per px of travel is
-    ``1 + k * max(0, 1/c - 1/cutoff)`` with ``c`` the full-resolution clearance (px) at the
-    cell. If the coarse grid cuts off part of the goal's region with room in it (clearance
-    >= 1.5 cells) because a passage is narrower than about two cells, it is solved again at
-    half the cell size, down to 1 px (slower: see benchmarks/bench_field.py).
+    Solved on a grid of ``downscale`` px cells (a visibility graph on cell centres): a cell
+    is free when its central pixel is, and a step between two cells is allowed only when the
+    full-resolution segment between their centres is free, so coarse paths are real free
+    polylines and a passage narrower than a cell stays open while a chain of centres fits
+    through it. Cost per px of travel is ``1 + k * max(0, 1/c - 1/cutoff)`` with ``c`` the
+    full-resolution clearance (px) averaged over the cell. The goal's neighbourhood is
+    seeded from an exact full-resolution solve in a window of 8 cells around it (a goal in
+    a corner or a narrow spot need not touch a free cell). If the coarse grid still cuts
+    off part of the goal's region with room in it (clearance >= 1.5 cells), it is solved
+    again at half the cell size, down to 1 px (slower: see benchmarks/bench_field.py).
     Values are in px-equivalent travel cost; cells the goal cannot reach are filled
     with their nearest reachable value plus a steep penalty so the gradient leads back to
     the reachable region, while pixels of other free components than the goal's are
     unreachable (value inf, direction None).
 
     Direction: within ``2.5 * downscale`` px of the goal, with a free straight line, the unit
-    vector to the goal (exact sub-pixel goal); elsewhere ``-grad`` of the bilinearly sampled
-    value, turned aside (by the smallest of +-15..90 degrees) if the point ``lookahead_px``
+    vector to the goal (exact sub-pixel goal); where the 4x4 cells around a point are all
+    reached and obstacle-free, ``-grad`` of the bilinearly sampled value; elsewhere (next to
+    obstacles, in passages narrower than a cell) the direction to the visible neighbouring
+    cell centre that minimises its value plus the travel cost to it. Either is turned aside
+    (by the smallest of +-15..90 degrees) if the point ``lookahead_px``
     ahead is an obstacle while the robot's pixel is free.
     """
 
@@ -438,6 +485,20 @@ class GeodesicField(Field):
         self.grid: np.ndarray = solved  # solver-cell values, filled (see class docstring)
         gy, gx = np.gradient(solved)
         self._gx, self._gy = gx / s, gy / s  # value per px
+        # Points whose four bilinear cells are all reached use the smooth gradient; the
+        # others (next to obstacles and in passages narrower than a cell) step to a visible
+        # neighbouring cell centre instead, since filled values there mean nothing.
+        # The gradient at a point reads cells -1..+2 around its bilinear cell (central
+        # differences), hence the 4x4 erosion; a cell holding any obstacle pixel (a wall
+        # thinner than a cell, values of both sides mixed) is not interior either.
+        clean = self._reached.copy()
+        if s > 1:
+            hc, wc = solved.shape
+            pad = np.zeros((hc * s, wc * s), np.uint8)
+            pad[:component.shape[0], :component.shape[1]] = component * 255
+            clean &= cv2.resize(pad, (wc, hc), interpolation=cv2.INTER_AREA) == 255
+        self._interior = cv2.erode(clean.astype(np.uint8), np.ones((4, 4), np.uint8),
+                                   anchor=(1, 1)) > 0
         self._values: np.ndarray | None = None
 
     def _solve(self, component: np.ndarray, s: int) -> np.ndarray | None:
@@ -449,9 +510,11 @@ class GeodesicField(Field):
             cfree = touched = component.astype(bool)  # touched: unused at s = 1
             clear = self.clearance_px
         else:
-            # Area average of the component: 255 = every pixel of the cell is free.
-            area = cv2.resize(component * 255, (wc, hc), interpolation=cv2.INTER_AREA)
-            cfree = area == 255
+            # A cell is free when its central pixel is, and a step between two cells is
+            # allowed only when the full-resolution segment between their centres is free:
+            # coarse paths are real free polylines, and a passage narrower than a cell
+            # stays open as long as a chain of cell centres fits through it.
+            cfree, blocked = _coarse_graph(component, s, hc, wc)
             # Cells holding a pixel with >= 1.5 s px clearance (a strip that wide always
             # contains whole free cells): those must stay reachable, or the grid closed a
             # passage leading to room the robot can use.
@@ -462,23 +525,10 @@ class GeodesicField(Field):
         with np.errstate(divide="ignore"):
             extra = k * np.maximum(0.0, 1.0 / np.maximum(clear, 0.5) - 1.0 / cut)
         cost = np.where(cfree, 1.0 + extra, np.inf)
-        # Seed free cells within 2.5 cells of the exact goal, in straight line of sight of
-        # it at full resolution, with their straight-line cost (px): the field is centred on
-        # the sub-pixel goal, and a goal a few px from a wall still finds free cells.
-        gx, gy = (self.goal[0] + 0.5) / s - 0.5, (self.goal[1] + 0.5) / s - 0.5
-        seed = np.full((hc, wc), np.inf)
-        r0, c0 = round(gy), round(gx)
-        rr, cc = np.mgrid[max(r0 - 3, 0):min(r0 + 4, hc), max(c0 - 3, 0):min(c0 + 4, wc)]
-        rr, cc = rr.ravel(), cc.ravel()
-        dist = np.hypot(cc - gx, rr - gy)
-        pick = cfree[rr, cc] & (dist <= _SEED_CELLS)
-        rr, cc, dist = rr[pick], cc[pick], dist[pick]
-        centres = np.stack([(cc + 0.5) * s - 0.5, (rr + 0.5) * s - 0.5], axis=1)
-        sight = self._segment_free(centres.astype(np.float64), np.array(self.goal))
-        seed[rr[sight], cc[sight]] = cost[rr[sight], cc[sight]] * dist[sight] * s
-        if not np.isfinite(seed).any():
+        seed = self._seed(cfree, cost, s)
+        if seed is None:
             return None
-        dist = _geodesic(cost * s, seed, rtol=_RTOL)
+        dist = _geodesic(cost * s, seed, rtol=_RTOL, blocked=None if s == 1 else blocked)
         reach = np.isfinite(dist)
         if s > 1:
             # Every such cell must be reachable or next to a reachable cell; slivers thinner
@@ -486,6 +536,7 @@ class GeodesicField(Field):
             near = cv2.dilate(reach.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
             if (touched & ~near).sum() > 0:
                 return None
+        self._reached = reach  # kept for the visibility step near obstacles (directions)
         unreached = (~reach).astype(np.uint8)
         if unreached.any():
             gap, lab = cv2.distanceTransformWithLabels(
@@ -496,6 +547,68 @@ class GeodesicField(Field):
             fill = finite[np.clip(lab.ravel() - 1, 0, len(src) - 1)].reshape(hc, wc)
             dist = np.where(reach, dist, fill + penalty * gap)
         return dist
+
+    def _seed(self, cfree: np.ndarray, cost: np.ndarray, s: int) -> np.ndarray | None:
+        """Initial solver-grid values: the exact travel cost (px) from the sub-pixel goal to
+        the free cells near it, or None if no free cell near the goal is reachable.
+
+        At ``s`` = 1 the goal's neighbours get their straight-line cost. On a coarse grid a
+        goal in a corner or a narrow spot may touch no whole free cell, so a full-resolution
+        solve in a window around the goal gives the cost to each cell's central pixel;
+        overestimates (paths leaving the window) are lowered by the coarse solve itself.
+        """
+        hc, wc = cfree.shape
+        gu, gv = self.goal
+        seed = np.full((hc, wc), np.inf)
+        if s == 1:
+            r0, c0 = round(gv), round(gu)
+            rr, cc = np.mgrid[max(r0 - 1, 0):min(r0 + 2, hc), max(c0 - 1, 0):min(c0 + 2, wc)]
+            rr, cc = rr.ravel(), cc.ravel()
+            pick = cfree[rr, cc]
+            rr, cc = rr[pick], cc[pick]
+            dist = np.hypot(cc - gu, rr - gv)
+            seed[rr, cc] = cost[rr, cc] * dist
+            return seed if np.isfinite(seed).any() else None
+        h, w = self.shape
+        half = _WINDOW_CELLS * s
+        # A fixed window size (shifted to stay inside the image) keeps one cached line
+        # order for every goal.
+        size_h, size_w = min(h, 2 * half + 1), min(w, 2 * half + 1)
+        top = int(np.clip(round(gv) - half, 0, h - size_h))
+        left = int(np.clip(round(gu) - half, 0, w - size_w))
+        win = (slice(top, top + size_h), slice(left, left + size_w))
+        free = self._free[win] > 0
+        clear = self.clearance_px[win]
+        k, cut = self.settings.clearance_weight_px, self.settings.clearance_cutoff_px
+        fine_cost = np.where(free, 1.0 + k * np.maximum(
+            0.0, 1.0 / np.maximum(clear, 0.5) - 1.0 / cut), np.inf)
+        fine_seed = np.full(free.shape, np.inf)
+        r0, c0 = round(gv) - top, round(gu) - left
+        rr, cc = np.mgrid[max(r0 - 1, 0):min(r0 + 2, size_h), max(c0 - 1, 0):min(c0 + 2, size_w)]
+        rr, cc = rr.ravel(), cc.ravel()
+        pick = free[rr, cc]
+        rr, cc = rr[pick], cc[pick]
+        fine_seed[rr, cc] = fine_cost[rr, cc] * np.hypot(cc + left - gu, rr + top - gv)
+        fine = _geodesic(fine_cost, fine_seed, rtol=_RTOL)
+        # Each coarse cell whose central pixel lies in the window's inner part.
+        crow = np.arange(hc) * s + s // 2 - top
+        ccol = np.arange(wc) * s + s // 2 - left
+        rows = np.flatnonzero((crow >= 0) & (crow < size_h))
+        cols = np.flatnonzero((ccol >= 0) & (ccol < size_w))
+        if not len(rows) or not len(cols):
+            return None
+        # Exact cell centres are half a pixel off the central pixel for even s.
+        yy, xx = np.meshgrid(crow[rows] - 0.5, ccol[cols] - 0.5, indexing="ij")
+        with np.errstate(invalid="ignore"):
+            sub = _bilinear(fine, xx.ravel(), yy.ravel()).reshape(xx.shape)
+        centre = np.ix_(crow[rows] + top, ccol[cols] + left)
+        inner = np.hypot(*np.meshgrid(crow[rows] + top - gv, ccol[cols] + left - gu,
+                                      indexing="ij")) <= half - s
+        ok = np.isfinite(sub) & cfree[np.ix_(rows, cols)] & inner & (self._free[centre] > 0)
+        block = seed[np.ix_(rows, cols)]
+        block[ok] = sub[ok]
+        seed[np.ix_(rows, cols)] = block
+        return seed if np.isfinite(seed).any() else None
 
     @property
     def values(self) -> np.ndarray:
@@ -533,6 +646,11 @@ class GeodesicField(Field):
         flat = ~(n > 1e-9)
         if flat.any():  # on a ridge or plateau: step to the lowest of 16 neighbours
             out[flat] = self._lowest_neighbour(p[flat])
+        xi = np.clip(np.floor(x), 0, self.grid.shape[1] - 1).astype(np.intp)
+        yi = np.clip(np.floor(y), 0, self.grid.shape[0] - 1).astype(np.intp)
+        edge = ~self._interior[yi, xi] & _is_free(self._free, p)
+        if edge.any():
+            out[edge] = self._visible_step(p[edge], out[edge])
 
         to_goal = np.array(self.goal) - p
         r = np.hypot(to_goal[:, 0], to_goal[:, 1])
@@ -544,6 +662,42 @@ class GeodesicField(Field):
 
         out = self._avoid(p, out)
         out[self._unreachable(p) | (r < _GOAL_EPS_PX)] = np.nan
+        return out
+
+    def _visible_step(self, p: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """Unit vectors from each point to the reached cell centre within 2.5 cells that
+        minimises its value plus the straight travel cost to it over a free segment
+        (``fallback`` rows where no centre is visible)."""
+        s = self.scale
+        hc, wc = self.grid.shape
+        x, y = self._cell(p)
+        offs = np.arange(-2, 4)
+        cr = np.floor(y)[:, None, None].astype(np.intp) + offs[None, :, None]
+        cc = np.floor(x)[:, None, None].astype(np.intp) + offs[None, None, :]
+        cr, cc = np.broadcast_arrays(cr, cc)
+        cr, cc = cr.reshape(len(p), -1), cc.reshape(len(p), -1)
+        ok = (cr >= 0) & (cr < hc) & (cc >= 0) & (cc < wc)
+        crc, ccc = np.clip(cr, 0, hc - 1), np.clip(cc, 0, wc - 1)
+        ok &= self._reached[crc, ccc]
+        centre = np.stack([(ccc + 0.5) * s - 0.5, (crc + 0.5) * s - 0.5], axis=-1)
+        delta = centre - p[:, None, :]
+        dist = np.hypot(delta[..., 0], delta[..., 1])
+        ok &= (dist >= 0.5 * s) & (dist <= 2.5 * s)  # a nearer centre would be overshot
+        inside, row, col = _pixel_index(self._free, p)
+        clear = np.where(inside, self.clearance_px[row, col], 0.0)
+        k, cut = self.settings.clearance_weight_px, self.settings.clearance_cutoff_px
+        step_cost = 1.0 + k * np.maximum(0.0, 1.0 / np.maximum(clear, 0.5) - 1.0 / cut)
+        score = np.where(ok, self.grid[crc, ccc] + step_cost[:, None] * dist, np.inf)
+        out = fallback.copy()
+        for i in range(len(p)):  # few points per call; check candidates best first
+            for j in np.argsort(score[i]):
+                if not np.isfinite(score[i, j]):
+                    break
+                n = max(2, math.ceil(2 * dist[i, j]) + 1)
+                t = np.linspace(0.0, 1.0, n)[:, None]
+                if _is_free(self._free, p[i] + t * delta[i, j]).all():
+                    out[i] = delta[i, j] / dist[i, j]
+                    break
         return out
 
     def _lowest_neighbour(self, p: np.ndarray) -> np.ndarray:

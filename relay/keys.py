@@ -6,11 +6,14 @@ can share one Zenoh network)::
     <p>/cam/<cam>/frame          Frame (latest-only)
     <p>/cam/<cam>/detection      Detection
     <p>/cam/<cam>/info           queryable: CameraInfo
+    <p>/cam/<cam>/alive          liveliness token: the camera's frames are being published
     <p>/codetect/<a>/<b>         CoDetection
     <p>/graph                    queryable: the handover graph (JSON)
     <p>/graph/edge/<a>/<b>       queryable: one handover edge (JSON)
+    <p>/graph/node/<cam>         queryable: one camera of the graph (JSON)
     <p>/graph/update             GraphUpdate notifications
     <p>/robot/<rid>/goal         Goal
+    <p>/robot/<rid>/traverse     Goal for a whole traversal (to the planner)
     <p>/robot/<rid>/plan         Plan
     <p>/robot/<rid>/cmd_vel      CmdVel
     <p>/robot/<rid>/status       Status
@@ -61,6 +64,8 @@ class ParsedKey:
 KINDS = (
     "frame", "detection", "info", "codetect", "graph", "graph_edge", "graph_update",
     "goal", "plan", "cmd_vel", "status", "alive", "stats", "sim",
+    "cam_alive", "graph_node",
+    "traverse",
 )
 
 
@@ -88,6 +93,10 @@ class Keys:
     def info(self, cam: str = "*") -> str:
         return self._k("cam", _name_or_star(cam, "camera"), "info")
 
+    def cam_alive(self, cam: str = "*") -> str:
+        """Liveliness token of one camera (a process may publish several cameras)."""
+        return self._k("cam", _name_or_star(cam, "camera"), "alive")
+
     def codetect(self, cam_a: str = "*", cam_b: str = "*") -> str:
         return self._k("codetect", _name_or_star(cam_a, "camera"), _name_or_star(cam_b, "camera"))
 
@@ -98,12 +107,19 @@ class Keys:
     def graph_edge(self, src: str = "*", dst: str = "*") -> str:
         return self._k("graph", "edge", _name_or_star(src, "camera"), _name_or_star(dst, "camera"))
 
+    def graph_node(self, cam: str = "*") -> str:
+        return self._k("graph", "node", _name_or_star(cam, "camera"))
+
     def graph_update(self) -> str:
         return self._k("graph", "update")
 
     # --- robots --------------------------------------------------------------------------
     def goal(self, robot: str = "*") -> str:
         return self._k("robot", _name_or_star(robot, "robot"), "goal")
+
+    def traverse(self, robot: str = "*") -> str:
+        """Traversal goals for the planner (the controllers take ``goal``)."""
+        return self._k("robot", _name_or_star(robot, "robot"), "traverse")
 
     def plan(self, robot: str = "*") -> str:
         return self._k("robot", _name_or_star(robot, "robot"), "plan")
@@ -143,6 +159,10 @@ class Keys:
         match parts:
             case ["cam", cam, ("frame" | "detection" | "info") as kind]:
                 return ParsedKey(kind, cam=cam)
+            case ["cam", cam, "alive"]:
+                return ParsedKey("cam_alive", cam=cam)
+            case ["graph", "node", cam]:
+                return ParsedKey("graph_node", cam=cam)
             case ["codetect", a, b]:
                 return ParsedKey("codetect", cam=a, cam_b=b)
             case ["graph"]:
@@ -153,6 +173,8 @@ class Keys:
                 return ParsedKey("graph_edge", cam=a, cam_b=b)
             case ["robot", rid, ("goal" | "plan" | "cmd_vel" | "status") as kind]:
                 return ParsedKey(kind, robot=rid)
+            case ["robot", rid, "traverse"]:
+                return ParsedKey("traverse", robot=rid)
             case ["alive", role, ident]:
                 return ParsedKey("alive", role=role, ident=ident)
             case ["stats", role, ident]:

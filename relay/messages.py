@@ -254,6 +254,8 @@ class CoDetection:
     pixel_b: tuple[float, float]  # u, v px in cam_b
     score: float = 1.0  # min of the two detection scores
     skew_ns: int = 0  # |stamp_a - stamp_b|
+    extent_a: float = 0.0  # px, farthest the detection box in a reaches from pixel_a (0 = unknown)
+    extent_b: float = 0.0  # px, the same in b
     TAG: ClassVar[str]
 
     def __post_init__(self) -> None:
@@ -331,6 +333,7 @@ class Status:
     step: int = 0  # index of the current plan step
     steps: int = 0  # steps in the plan
     detail: str = ""
+    handovers: int = 0  # handovers done so far in this traversal (planner)
     TAG: ClassVar[str]
 
     def __post_init__(self) -> None:
@@ -360,6 +363,9 @@ class HandoverEdge:
     dst_px: tuple[float, float]
     support: int = 0  # co-detections in the cluster
     clearance_px: float = 0.0  # distance of src_px to the nearest obstacle in src
+    dst_clearance_px: float = 0.0  # distance of dst_px to the nearest obstacle in dst
+    cluster_px: tuple[tuple[float, float], ...] = ()  # u, v px in src of the cluster's pairs
+    #: (a sample of at most a few hundred when the cluster is larger; support counts all)
 
     def __post_init__(self) -> None:
         _require(self.src != self.dst, f"edge {self.src}->{self.dst} is a self-loop")
@@ -379,11 +385,13 @@ class CameraGraph:
     edges: tuple[HandoverEdge, ...] = ()
     revision: int = 0  # increases with every change
     stamp_ns: int = 0
+    unavailable: tuple[str, ...] = ()  # nodes whose camera is offline now (edges are kept)
     TAG: ClassVar[str]
 
     def __post_init__(self) -> None:
         _require(len(set(self.nodes)) == len(self.nodes), "graph nodes must be unique")
         known = set(self.nodes)
+        _require(set(self.unavailable) <= known, "unavailable cameras must be graph nodes")
         seen: set[tuple[str, str]] = set()
         for e in self.edges:
             _require(e.src in known and e.dst in known,
@@ -468,6 +476,18 @@ class SimDrive:
     v: float  # m/s
     w: float  # rad/s
     seq: int
+    TAG: ClassVar[str]
+
+
+@message("sim_place")
+@dataclass(frozen=True)
+class SimPlace:
+    """Simulator only: put the robot at a pose, stopped (the experiment's scorer)."""
+
+    robot: str
+    x: float  # m
+    y: float  # m
+    theta: float  # rad
     TAG: ClassVar[str]
 
 

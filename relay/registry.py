@@ -15,6 +15,13 @@ PROCESSES: dict[str, str] = {
     "blob-detector": "operators.blob_detector:main",
     "detection-sink": "operators.detection_sink:main",
     "controller": "operators.controller:main",
+    "camera-info": "operators.camera_info:main",
+    "drivable-setup": "operators.drivable_setup:main",
+    "viz": "operators.viz:main",
+    "codetect": "operators.codetect:main",
+    "graph": "operators.graph_service:main",
+    "detector": "operators.detector:main",
+    "planner": "operators.planner:main",
 }
 
 

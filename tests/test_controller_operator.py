@@ -286,3 +286,62 @@ def test_repeated_cam_flags_merge():
                             "--mask-dir", "m"], "--cam") == \
         ["--robot", "tb2", "--mask-dir", "m", "--cam", "7", "8", "9", "10"]
     assert _merge_repeated(["--robot", "x"], "--cam") == ["--robot", "x"]
+
+
+def test_mask_margin_keeps_the_centre_off_the_boundary_but_not_off_the_goal(mask_dir):
+    h = make(mask_dir, mask_margin_px=8)
+    h.send(K.goal(ROBOT), goal("7", 96, 60))  # 4 px from the block: inside the margin
+    free = h.operator.target.field.free
+    assert not free[60, 8] and free[60, 20]  # the wall on the left now ends 8 px further in
+    assert free[60, 96] and free[60, 92]  # the goal's neighbourhood stays drivable
+    assert not free[35, 110] and free[30, 110]  # 5 px above the block: off; 10 px: on
+    out = h.send(K.detection("7"), det("7", 1.0, center=(30.0, 60.0), heading=0.0))
+    assert of(out, CmdVel)  # the robot drives to it
+    with pytest.raises(ValueError, match="mask_margin_px"):
+        ControllerOperatorSettings(cam=("7",), mask_margin_px=-1)
+
+
+def test_plan_and_step_goal_for_the_same_pixel_build_one_field(mask_dir, monkeypatch):
+    import operators.controller as controller_module
+
+    built = []
+
+    def counting(kind, mask, goal_uv, *a, **kw):
+        built.append(goal_uv)
+        return make_field(kind, mask, goal_uv, *a, **kw)
+
+    monkeypatch.setattr(controller_module, "make_field", counting)
+    h = make(mask_dir)
+    plan = Plan(robot=ROBOT, goal_id="t1", stamp_ns=5,
+                steps=(PlanStep("7", 60, 100, "8"), PlanStep("8", 30, 30)))
+    h.send(K.plan(ROBOT), plan)
+    h.send(K.goal(ROBOT), goal("7", 60, 100, gid="t1#0.0"))
+    h.send(K.goal(ROBOT), goal("7", 30, 30, gid="t1#0.1"))
+    h.send(K.goal(ROBOT), goal("7", 60, 100, gid="t1#0.2"))
+    assert built == [(60, 100), (30, 30)]  # the third goal meets the first pixel again
+
+
+def test_plans_are_only_announcements_when_not_following_them(mask_dir):
+    h = make(mask_dir, follow_plans=False)
+    plan = Plan(robot=ROBOT, goal_id="t1", stamp_ns=5, steps=(PlanStep("7", 60, 100),))
+    assert h.send(K.plan(ROBOT), plan) == []
+    assert h.send(K.detection("7"), det("7", 1.0, (40, 20))) == []  # no target, no command
+
+
+def test_handover_within_a_traversal_sends_no_zero_but_a_stop_goal_does(mask_dir):
+    h = make(mask_dir, cams=("7",))
+    h.send(K.goal(ROBOT), goal("7", 40, 100, gid="t1#0.0"))
+    assert of(h.send(K.detection("7"), det("7", 1.0, (40, 20))), CmdVel)  # driving
+    # The planner hands over to camera 8 (another controller): no braking zero from here.
+    assert h.send(K.goal(ROBOT), goal("8", 30, 30, gid="t1#0.1")) == []
+    assert h.send(K.detection("7"), det("7", 1.1, (40, 22))) == []  # and no more commands
+    # A new traversal or a stop goal (camera "") while driving brakes the robot.
+    h.send(K.goal(ROBOT), goal("7", 40, 100, gid="t2#0.0"))
+    h.send(K.detection("7"), det("7", 2.0, (40, 20)))
+    zero = of(h.send(K.goal(ROBOT), goal("", 0, 0, gid="t2#stop")), CmdVel)
+    assert [(c.v, c.w) for c in zero] == [(0.0, 0.0)]
+    # A goal of another traversal for another camera also brakes first.
+    h.send(K.goal(ROBOT), goal("7", 40, 100, gid="t3#0.0"))
+    h.send(K.detection("7"), det("7", 3.0, (40, 20)))
+    zero = of(h.send(K.goal(ROBOT), goal("8", 30, 30, gid="t4#0.0")), CmdVel)
+    assert [(c.v, c.w) for c in zero] == [(0.0, 0.0)]

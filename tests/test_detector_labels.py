@@ -10,6 +10,7 @@ import pytest
 
 from relay.detector.labels import (
     LabelError,
+    headings_from_segments,
     headings_from_track,
     interpolate_boxes,
     label_document,
@@ -136,3 +137,55 @@ def test_heading_from_motion_rejects_small_steps_gaps_unseen_and_curves() -> Non
     assert np.isnan(headings_from_track(arc, t, np.ones(n, bool), max_turn_deg=8)).all()
     with pytest.raises(ValueError, match="window"):
         headings_from_track(line, t, np.ones(n, bool), window=4)
+
+
+def _errors_deg(h: np.ndarray, true: np.ndarray) -> np.ndarray:
+    lab = np.isfinite(h)
+    return np.degrees(np.abs((h[lab] - true[lab] + np.pi) % (2 * np.pi) - np.pi))
+
+
+def test_segment_headings_beat_windows_on_a_noisy_track() -> None:
+    rng = np.random.default_rng(1)
+    c, t, s, true = _track(rng, noise=0.8)
+    seg = headings_from_segments(c, t, s)
+    win = headings_from_track(c, t, s)
+    assert not np.isfinite(seg[~s]).any()  # never while turning
+    assert np.isfinite(seg[s]).mean() > 0.9  # nearly every straight frame, ends included
+    e_seg, e_win = _errors_deg(seg, true), _errors_deg(win, true)
+    assert np.median(e_seg) < 1.0 and e_seg.max() < 2.5
+    assert np.median(e_seg) < 0.5 * np.median(e_win), (np.median(e_seg), np.median(e_win))
+    # One label per run: the run's frames all carry the same heading.
+    assert np.ptp(seg[:40][np.isfinite(seg[:40])]) == 0
+
+
+def test_segment_headings_drop_outliers_and_split_runs() -> None:
+    n = 40
+    t = np.arange(n) * 100
+    line = np.c_[np.arange(n) * 2.0, np.arange(n) * 1.0]  # atan2(1, 2)
+    bad = line.copy()
+    bad[20] += (0.0, 9.0)  # one wild detection
+    h = headings_from_segments(bad, t, np.ones(n, bool))
+    assert np.isnan(h[20]) and np.isfinite(np.delete(h, 20)).all()
+    np.testing.assert_allclose(np.delete(h, 20), math.atan2(1, 2), atol=1e-6)
+    # Time order gives the sign: the same points driven backwards point the other way.
+    back = headings_from_segments(line[::-1].copy(), t, np.ones(n, bool))
+    np.testing.assert_allclose(back, math.atan2(-1, -2), atol=1e-6)
+    holed = line.copy()
+    holed[10] = np.nan  # unseen: the runs on either side are labelled separately
+    h = headings_from_segments(holed, t, np.ones(n, bool))
+    assert np.isnan(h[10]) and np.isfinite(h[:10]).all() and np.isfinite(h[11:]).all()
+    short = np.ones(n, bool)
+    short[5] = False  # a 5-frame run before it is too short (min_frames 6)
+    assert np.isnan(headings_from_segments(line, t, short)[:5]).all()
+    gap = t.copy()
+    gap[30:] += 1000  # dropped frames: the 10 after the gap are their own run
+    h = headings_from_segments(line, gap, np.ones(n, bool))
+    assert np.isfinite(h).all()
+    still = np.c_[np.linspace(0, 4, n), np.zeros(n)]  # 4 px in all: too little motion
+    assert np.isnan(headings_from_segments(still, t, np.ones(n, bool))).all()
+    arc = np.c_[80 * np.cos(np.linspace(0, 1.2, n)), 80 * np.sin(np.linspace(0, 1.2, n))]
+    assert np.isnan(headings_from_segments(arc, t, np.ones(n, bool))).all()  # a curve
+    with pytest.raises(ValueError, match="min_frames"):
+        headings_from_segments(line, t, np.ones(n, bool), min_frames=2)
+    with pytest.raises(ValueError, match="straight_mask"):
+        headings_from_segments(line, t, np.ones(n - 1, bool))

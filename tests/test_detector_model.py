@@ -17,6 +17,8 @@ from relay.detector.model import (
     crop_square,
     decode_heading,
     load_checkpoint,
+    mask_crop,
+    orientation_crop,
     save_checkpoint,
 )
 
@@ -78,6 +80,8 @@ def test_checkpoint_round_trip(tmp_path) -> None:
         for b in m.modules():
             if isinstance(b, torch.nn.BatchNorm2d):
                 b.running_mean.uniform_(-0.1, 0.1)
+    bg = np.random.default_rng(3).integers(0, 255, (128, 160, 3), dtype=np.uint8)
+    m.set_background(bg)
     p = save_checkpoint(tmp_path / "sub" / "cam7.pt", m, SMALL, "7", {"spin_frames": 10},
                         {"val_center_px": 1.5})
     assert not list(p.parent.glob("*.tmp"))  # temp file renamed away
@@ -87,6 +91,7 @@ def test_checkpoint_round_trip(tmp_path) -> None:
     assert ck.version.startswith("7-")
     for k, v in m.state_dict().items():
         assert torch.equal(v, ck.model.state_dict()[k]), k
+    np.testing.assert_array_equal(ck.model.background_image(), bg)  # the empty scene too
     frame = np.random.default_rng(2).integers(0, 255, (128, 160, 3), dtype=np.uint8)
     assert Detector(m).detect(frame) == Detector.load(p).detect(frame)
 
@@ -121,3 +126,36 @@ def test_missing_corrupt_and_incompatible_checkpoints(tmp_path) -> None:
     torch.save(blob, other)
     with pytest.raises(DetectorError, match="version 99"):
         load_checkpoint(other)
+
+
+def test_mask_crop_keeps_the_robot_and_greys_the_background() -> None:
+    rng = np.random.default_rng(0)
+    bg = rng.integers(40, 200, (64, 64, 3), dtype=np.uint8)
+    frame = np.clip(bg.astype(np.int16) * 1.1, 0, 255).astype(np.uint8)  # exposure flicker
+    frame[20:40, 24:36] = (30, 90, 240)  # the robot
+    out = mask_crop(frame, bg, SMALL)
+    np.testing.assert_array_equal(out[22:38, 26:34], frame[22:38, 26:34])
+    far = np.ones((64, 64), bool)
+    far[16:44, 20:40] = False
+    assert np.abs(out[far].astype(int) - 128).max() <= 8  # flicker removed, background grey
+    # Without a background (none stored yet) the crop is the plain frame crop.
+    full = np.zeros((128, 160, 3), np.uint8)
+    full[40:60, 60:80] = 200
+    plain = orientation_crop(full, None, 70.0, 50.0, 32.0, SMALL)
+    assert plain.shape == (SMALL.crop, SMALL.crop, 3) and plain.max() == 200
+
+
+def test_background_shape_is_checked_and_mirror_average_is_a_valid_heading() -> None:
+    m = _model()
+    with pytest.raises(DetectorError, match="background: expected uint8 128x160x3"):
+        m.set_background(np.zeros((480, 640, 3), np.uint8))
+    cfg0 = DetectorConfig(**{**SMALL.to_dict(), "heat_threshold": 0.0, "obj_threshold": 0.0})
+    model = _model(cfg=cfg0)
+    frame = np.random.default_rng(4).integers(0, 255, (128, 160, 3), dtype=np.uint8)
+    crop = orientation_crop(frame, None, 80.0, 64.0, 40.0, cfg0)
+    det = Detector(model)
+    a = det._heading(crop)
+    b = det._heading(np.ascontiguousarray(crop[:, ::-1]))
+    # The mirrored crop's heading is the mirror of the crop's: a -> pi - a.
+    assert -math.pi <= a <= math.pi
+    assert abs(math.remainder(b - (math.pi - a), 2 * math.pi)) < 1e-5

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import shutil
 
 import cv2
 import numpy as np
@@ -13,6 +14,7 @@ import torch
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
 from relay.detector.collect import (
+    ChunkError,
     CollectSettings,
     chunks,
     collect_negatives,
@@ -34,6 +36,7 @@ from relay.detector.train import (
     OrientData,
     TrainSettings,
     _orient_batch,
+    _orient_context,
     position_data,
     train_orientation,
     train_position,
@@ -169,3 +172,76 @@ def test_walk_stays_in_boundary_and_labels_heading(world: World, tmp_path) -> No
     assert labelled >= 20
     again = collect_walk(world, CAM, tmp_path, _TruthDetector(world), TINY)
     assert again["walk_new"] == 0  # resumable: the target is already on disk
+    # Labels against the scorer's truth are in the summary (scoring only, never stored).
+    assert out["walk_labels"] >= 20 and out["walk_label_err_median_deg"] < 2.0
+    # A damaged chunk (as after a crash of something that wrote it) is found and redone;
+    # the whole one is kept as it is, and the new chunk does not overwrite it.
+    first, second = chunks(tmp_path, "walk")
+    kept = second.read_bytes()
+    first.write_bytes(first.read_bytes()[:1000])
+    with pytest.raises(ChunkError, match=r"walk_000\.npz: unreadable chunk"):
+        load_kind(tmp_path, "walk")
+    log: list[str] = []
+    redo = collect_walk(world, CAM, tmp_path, _TruthDetector(world), TINY, log=log.append)
+    assert redo["walk_new"] == TINY.chunk_frames and any("walk_000" in m for m in log)
+    assert second.read_bytes() == kept
+    assert [p.name for p in chunks(tmp_path, "walk")] == ["walk_001.npz", "walk_002.npz"]
+    assert sum(len(c["stamp_ns"]) for c in load_kind(tmp_path, "walk")) == TINY.walk_frames
+
+
+def test_interrupted_spins_are_detected_redone_and_the_rest_reused(world: World, spin_dir,
+                                                                   tmp_path) -> None:
+    root = tmp_path / "cam7"
+    shutil.copytree(spin_dir, root)
+    paths = chunks(root, "spins")
+    before = {p: p.read_bytes() for p in paths}
+    # A kill while writing the third chunk: what write_atomic leaves is a temp file; a
+    # chunk truncated by other means (full disk, partial copy) is the worse case.
+    (root / ".spins_002.npz.x1y2.tmp").write_bytes(before[paths[2]][:5000])
+    paths[2].write_bytes(before[paths[2]][: len(before[paths[2]]) // 2])
+    neg = chunks(root, "negatives")[0]
+    neg.write_bytes(b"PK\x03\x04 not a zip")
+    log: list[str] = []
+    out = collect_spins(world, CAM, root, TINY, log=log.append)
+    assert out["spins_written"] == 1
+    assert collect_negatives(world, CAM, root, TINY, log=log.append)["negatives"] == 20
+    assert len(log) == 3 and not list(root.glob(".*.tmp"))
+    for p in paths[:2]:
+        assert p.read_bytes() == before[p]  # reused untouched
+    redone = load_kind(root, "spins")[2]
+    old = np.load(io.BytesIO(before[paths[2]]))
+    np.testing.assert_allclose(redone["boxes"], old["boxes"], atol=1.0)  # the same spin
+    assert len(load_kind(root, "negatives")[0]["stamp_ns"]) == 20
+
+
+def _dot_frames(n: int, rng: np.random.Generator) -> OrientData:
+    """A white disc with an orange dot 9 px along the heading, for augmentation geometry."""
+    frames, boxes, heading = [], [], []
+    for _ in range(n):
+        f = np.full((96, 96, 3), 90, np.uint8)
+        a = rng.uniform(-math.pi, math.pi)
+        cv2.circle(f, (48, 48), 14, (235, 235, 235), -1)
+        cv2.circle(f, (round(48 + 9 * math.cos(a)), round(48 + 9 * math.sin(a))), 4,
+                   (30, 70, 230), -1)
+        frames.append(f)
+        boxes.append((33.5, 33.5, 62.5, 62.5))
+        heading.append(a)
+    return OrientData(frames, np.array(boxes), np.array(heading), np.zeros(n, bool))
+
+
+def test_orientation_augmentation_turns_crop_and_label_alike() -> None:
+    data = _dot_frames(24, np.random.default_rng(3))
+    cfg = DetectorConfig(orient_mask=False)
+    ctx = _orient_context(data, cfg)
+    x, ang = _orient_batch(data, np.arange(24), cfg, np.random.default_rng(4), True, ctx,
+                           rotate=math.pi)
+    img = (x.numpy().transpose(0, 2, 3, 1) + 0.5) * 255  # BGR
+    err = []
+    for k in range(24):
+        dot = img[k, ..., 2] - img[k, ..., 0] > 100  # orange: red far above blue
+        disc = img[k].min(2) > 180
+        vv, uu = np.nonzero(dot)
+        cv_, cu = np.argwhere(disc | dot).mean(0)
+        a = math.atan2(vv.mean() - cv_, uu.mean() - cu)
+        err.append(abs(math.degrees(wrap_angle(a - float(ang[k])))))
+    assert max(err) < 8.0, err  # turned, mirrored and shifted crops keep their labels

@@ -121,6 +121,60 @@ def test_real_simulator_camera() -> None:
     assert iou(mask, world.floor_mask("w2")) >= 0.9
 
 
+def two_floor_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A grey tiled floor and, beside it, a blue carpet (another surface), under walls."""
+    rng = np.random.default_rng(4)
+    img = np.full((H, W, 3), (120, 150, 170), np.uint8)  # walls
+    grey = np.zeros((H, W), np.uint8)
+    grey[100:, :150] = 255
+    blue = np.zeros((H, W), np.uint8)
+    blue[100:, 170:] = 255
+    img[grey > 0] = (160, 165, 168)
+    img[blue > 0] = (150, 90, 60)
+    noisy = img.astype(np.int16) + rng.normal(0, 2.0, img.shape).astype(np.int16)
+    return np.clip(noisy, 0, 255).astype(np.uint8), grey, blue
+
+
+def test_several_prompts_give_the_union_of_their_surfaces() -> None:
+    img, grey, blue = two_floor_scene()
+    one = segment_drivable(img, (70, 180))
+    assert iou(one, grey) > 0.95 and not (one & blue).any()
+    both = segment_drivable(img, [(70, 180), (240, 180)])
+    assert iou(both, grey | blue) > 0.95
+    # A second prompt inside the first region adds nothing; a bad one is still an error.
+    assert np.array_equal(segment_drivable(img, [(70, 180), (80, 200)]), one)
+    with pytest.raises(DrivableError, match="outside"):
+        segment_drivable(img, [(70, 180), (400, 10)])
+    with pytest.raises(DrivableError, match="prompt"):
+        segment_drivable(img, "bad")  # type: ignore[arg-type]
+
+
+def test_floor_of_another_room_through_a_doorway_is_found() -> None:
+    """Default scenario camera 8 sees office A's carpet through a door of the tiled corridor:
+    the openings step adds it from the one corridor prompt; without it, it is missed."""
+    from edge.sim.scenario import load_scenario
+    from edge.sim.world import World
+
+    world = World(load_scenario("default"))
+    spec = world.scenario.camera("8")
+    world.place_robot(5.5, -1.5, 0.0)  # in meeting room B, out of camera 8's view
+    assert not world.robot_mask("8").any()
+    frames = []
+    for _ in range(3):
+        frames.append(world.render("8"))
+        world.step(0.1)
+    floor = world.floor_mask("8") > 0
+    view = world.static_view("8")
+    room = world.floor_map.room_at(view.points[..., 0], view.points[..., 1])
+    carpet = floor & (room == [r.id for r in world.scenario.rooms].index("office_a"))
+    assert carpet.sum() > 3000
+    mask = segment_drivable(frames, spec.prompt) > 0
+    assert (mask & carpet).sum() > 0.8 * carpet.sum()
+    assert iou(mask, floor) >= 0.93
+    single = segment_drivable(frames, spec.prompt, DrivableSettings(opening_max_frac=0)) > 0
+    assert (single & carpet).sum() < 0.1 * carpet.sum()
+
+
 # -- Segment Anything backend ----------------------------------------------------------
 
 

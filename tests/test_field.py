@@ -201,14 +201,37 @@ def test_unreachable_region_gives_none_and_inf() -> None:
     assert math.isfinite(f.values[240, 450])
 
 
-def test_thin_passage_is_kept_by_refining_the_grid() -> None:
+@pytest.mark.parametrize(("rows", "refined"), [
+    ((200, 203), False),  # a 3 px doorway through a row of cell centres (4c + 2): kept
+    ((200, 201), True),  # 1 px: no free segment between cell centres at 4 px, refined
+])
+def test_thin_passage_is_kept(rows: tuple[int, int], refined: bool) -> None:
     m = room()
     m[:, 318:322] = 0
-    m[200:203, 318:322] = 255  # a 3 px wide doorway: closed on the 4 px grid
+    m[rows[0]:rows[1], 318:322] = 255
     f = GeodesicField(m, (500, 240), GeodesicSettings(downscale=4))
-    assert f.scale < 4
+    assert (f.scale < 4) == refined
     assert math.isfinite(f.value(100, 240))
     path = follow(f, (100, 240), step=0.5, max_steps=4000)
+    assert f.goal_distance(*path[-1]) < 5.0
+    assert free_along(m, path)
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 45.0, 63.4])
+def test_coarse_grid_never_steps_across_a_thin_wall(angle: float) -> None:
+    """A 2 px wall (at several slopes), thinner than a 4 px cell: the field goes round its
+    end. (A 1 px 8-connected line leaves diagonal gaps that 8-connected free space crosses.)"""
+    m = room()
+    c, s_ = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+    a = (320 - 400 * c, 240 - 400 * s_)
+    cv2.line(m, (round(a[0]), round(a[1])), (320, 240), 0, 2)  # ends at the image centre
+    goal = (320 - 30 * s_ - 30 * c, 240 + 30 * c - 30 * s_)  # beside the wall, one side
+    start = (320 + 30 * s_ - 30 * c, 240 - 30 * c - 30 * s_)  # mirror image, other side
+    f = GeodesicField(m, goal, GeodesicSettings(downscale=4))
+    assert f.scale == 4
+    # Round the wall's end (at the centre): much longer than the 60 px straight line.
+    assert f.value(*start) > 1.4 * math.dist(start, goal)
+    path = follow(f, start, step=0.5, max_steps=4000)
     assert f.goal_distance(*path[-1]) < 5.0
     assert free_along(m, path)
 

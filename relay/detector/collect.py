@@ -5,7 +5,9 @@ camera edge, commands to the robot edge) will drive the same steps through the b
 
 Per camera, three datasets, each a directory of chunk files ``<kind>_<nnn>.npz`` written
 atomically (temp + fsync + os.replace), so an interrupted collection keeps every chunk
-written so far and a rerun skips them:
+written so far and a rerun skips them. A rerun first checks what is there
+(:func:`valid_chunks`): stray temp files of a killed write and chunks that do not read back
+whole (truncated, garbage, arrays missing) are removed and collected again:
 
 - ``spins``: one chunk per spin location. The robot is placed at a location (standing in
   for the installer driving it there) and turns ``spin_turns`` full turns in place. Labels
@@ -44,7 +46,7 @@ import cv2
 import numpy as np
 
 from relay.atomic import write_atomic
-from relay.detector.labels import interpolate_boxes
+from relay.detector.labels import headings_from_segments, interpolate_boxes, wrap_angle
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -97,13 +99,67 @@ def chunks(root: Path, kind: str) -> list[Path]:
     return sorted(Path(root).glob(f"{kind}_[0-9][0-9][0-9].npz"))
 
 
-def load_kind(root: Path, kind: str) -> list[dict[str, np.ndarray]]:
-    """All chunks of one kind, as dicts of arrays (frames not yet decoded)."""
-    out = []
+# Arrays every chunk of a kind must hold, beyond jpeg, jpeg_off and stamp_ns.
+CHUNK_ARRAYS = {"spins": ("boxes", "centers"), "negatives": (),
+                "walk": ("seen", "det_center", "det_box", "cmd", "straight")}
+
+
+class ChunkError(RuntimeError):
+    """A chunk file that cannot be used (truncated, garbage, arrays missing or inconsistent)."""
+
+
+def read_chunk(path: Path, kind: str) -> dict[str, np.ndarray]:
+    """All arrays of one chunk, checked: ChunkError naming the file and the problem."""
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}  # reads every array: finds truncation
+    except Exception as e:  # zipfile / numpy raise many types for a damaged file
+        raise ChunkError(f"{path}: unreadable chunk ({type(e).__name__}: {e})") from None
+    need = ("jpeg", "jpeg_off", "stamp_ns", *CHUNK_ARRAYS.get(kind, ()))
+    missing = [k for k in need if k not in arrays]
+    if missing:
+        raise ChunkError(f"{path}: chunk lacks {missing}")
+    n = len(arrays["stamp_ns"])
+    off = arrays["jpeg_off"]
+    if len(off) != n + 1 or off[0] != 0 or off[-1] != len(arrays["jpeg"]) or \
+            (np.diff(off) < 0).any():
+        raise ChunkError(f"{path}: JPEG offsets do not fit {n} frames")
+    bad = [k for k in need[3:] if len(arrays[k]) != n]
+    if bad:
+        raise ChunkError(f"{path}: {bad} do not have {n} rows")
+    return arrays
+
+
+def valid_chunks(root: Path, kind: str, log: Callable[[str], None] | None = None
+                 ) -> list[Path]:
+    """Chunks of one kind that read back whole; the rest is removed so it is collected again.
+
+    A collection killed while writing leaves at most a stray temp file beside the chunks
+    (:func:`relay.atomic.write_atomic`); a chunk damaged otherwise (a full disk, a partial
+    copy) fails :func:`read_chunk`. Both are deleted, named through ``log``.
+    """
+    root = Path(root)
+    for tmp in root.glob(f".{kind}_*.tmp"):
+        tmp.unlink(missing_ok=True)
+        if log:
+            log(f"{tmp}: removed a partly written chunk")
+    good = []
     for p in chunks(root, kind):
-        with np.load(p) as z:
-            out.append({k: z[k] for k in z.files})
-    return out
+        try:
+            read_chunk(p, kind)
+        except ChunkError as e:
+            p.unlink(missing_ok=True)
+            if log:
+                log(f"{e}; removed, it is collected again")
+            continue
+        good.append(p)
+    return good
+
+
+def load_kind(root: Path, kind: str) -> list[dict[str, np.ndarray]]:
+    """All chunks of one kind, as dicts of arrays (frames not yet decoded); ChunkError for
+    a damaged one (a collection run again replaces it, see :func:`valid_chunks`)."""
+    return [read_chunk(p, kind) for p in chunks(root, kind)]
 
 
 def jpeg_roundtrip(frame: np.ndarray, quality: int) -> np.ndarray:
@@ -140,8 +196,11 @@ def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np
 
 
 def collect_spins(world: Any, cam: str, root: Path, s: CollectSettings,
-                  progress: Progress | None = None) -> dict[str, Any]:
-    """Labelled spins for one camera into ``root/spins_<k>.npz``; skips existing chunks."""
+                  progress: Progress | None = None, log: Callable[[str], None] | None = None
+                  ) -> dict[str, Any]:
+    """Labelled spins for one camera into ``root/spins_<k>.npz``; skips chunks already there
+    and whole, redoes damaged or missing ones (the same spin: the draws do not depend on
+    which chunks exist)."""
     rng = np.random.default_rng([s.seed, 11])
     fps = world.scenario.camera(cam).fps
     q = world.scenario.sensor.jpeg_quality
@@ -150,10 +209,11 @@ def collect_spins(world: Any, cam: str, root: Path, s: CollectSettings,
     accel = world.scenario.robot.angular_accel
     n_frames = math.ceil((2 * math.pi * s.spin_turns / rate + rate / accel) * fps) + 1
     written = 0
+    have = set(valid_chunks(root, "spins", log))
     for k, (x, y) in enumerate(locs):
         path = Path(root) / f"spins_{k:03d}.npz"
         theta = float(rng.uniform(-math.pi, math.pi))  # drawn even when skipping: resumable
-        if path.exists():
+        if path in have:
             continue
         world.place_robot(float(x), float(y), theta)
         world.set_command(0.0, rate)
@@ -204,11 +264,13 @@ def out_of_view_positions(world: Any, cam: str, n: int, rng: np.random.Generator
 
 
 def collect_negatives(world: Any, cam: str, root: Path, s: CollectSettings,
-                      progress: Progress | None = None) -> dict[str, Any]:
-    """Frames without the robot into ``root/negatives_000.npz`` (skipped if present)."""
+                      progress: Progress | None = None, log: Callable[[str], None] | None = None
+                      ) -> dict[str, Any]:
+    """Frames without the robot into ``root/negatives_000.npz`` (skipped if there and
+    whole)."""
     path = Path(root) / "negatives_000.npz"
-    if path.exists():
-        return {"negatives": len(np.load(path)["stamp_ns"])}
+    if path in valid_chunks(root, "negatives", log):
+        return {"negatives": len(read_chunk(path, "negatives")["stamp_ns"])}
     rng = np.random.default_rng([s.seed, 12])
     fps = world.scenario.camera(cam).fps
     spots = out_of_view_positions(world, cam, max(4, s.n_negatives // 10), rng)
@@ -293,19 +355,31 @@ class _Walker:
         return self.s.walk_speed, 0.0
 
 
+def _label_error_summary(errs: list[np.ndarray]) -> dict[str, Any]:
+    """Heading-from-motion label error against truth (deg), for the install summary."""
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    if not e.size:
+        return {"walk_labels": 0}
+    return {"walk_labels": int(e.size),
+            "walk_label_err_median_deg": round(float(np.median(e)), 2),
+            "walk_label_err_p95_deg": round(float(np.percentile(e, 95)), 2)}
+
+
 def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSettings,
                  boundary: np.ndarray | None = None, start_xy: tuple[float, float] | None = None,
-                 progress: Progress | None = None) -> dict[str, Any]:
+                 progress: Progress | None = None, log: Callable[[str], None] | None = None
+                 ) -> dict[str, Any]:
     """Random walk driven by ``detector`` (a :class:`relay.detector.model.Detector`).
 
-    Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing chunks count towards
-    ``walk_frames`` (a rerun continues where an interrupted one stopped, with a new walk).
+    Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing whole chunks count
+    towards ``walk_frames`` (a rerun continues where an interrupted one stopped, with a new
+    walk; damaged chunks are removed and their frames collected again).
     If the robot stays unseen for 10 s it is put back at ``start_xy`` (the installer).
     """
     root = Path(root)
-    done = chunks(root, "walk")
-    have = sum(len(np.load(p)["stamp_ns"]) for p in done)
-    k = len(done)
+    done = valid_chunks(root, "walk", log)
+    have = sum(len(read_chunk(p, "walk")["stamp_ns"]) for p in done)
+    k = int(done[-1].stem.rsplit("_", 1)[1]) + 1 if done else 0  # never over a whole chunk
     rng = np.random.default_rng([s.seed, 13, k])
     fps = world.scenario.camera(cam).fps
     q = world.scenario.sensor.jpeg_quality
@@ -318,6 +392,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     buf: dict[str, list] = {k_: [] for k_ in ("frame", "stamp", "seen", "c", "b", "cmd",
                                                "straight")}
     resets, t0, err, missed = 0, time.perf_counter(), [], 0
+    true_heading: list[float] = []  # scoring only: the labels' error in the summary
+    label_err: list[np.ndarray] = []
     n_new = max(0, s.walk_frames - have)
     for i in range(n_new):
         frame = world.render(cam)
@@ -327,6 +403,7 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
         t = world.truth(cam)  # scoring the detections only (summary), never acted on
         if o.seen and t.visible and t.center is not None:
             err.append(math.dist(o.center, t.center))
+        true_heading.append(t.heading_img if t.heading_img is not None else math.nan)
         missed += (not o.seen) and t.visible_fraction >= 0.99
         buf["frame"].append(frame)
         buf["stamp"].append(world.time_ns)
@@ -348,6 +425,13 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
                        det_box=np.array(buf["b"], np.float32),
                        cmd=np.array(buf["cmd"], np.float32),
                        straight=np.array(buf["straight"], bool))
+            lab = headings_from_segments(np.array(buf["c"], np.float64),
+                                         np.array(buf["stamp"], np.int64),
+                                         np.array(buf["straight"], bool))
+            ok = np.isfinite(lab)
+            label_err.append(np.degrees(np.abs(wrap_angle(lab[ok] -
+                                                          np.array(true_heading)[ok]))))
+            true_heading.clear()
             k += 1
             for v_ in buf.values():
                 v_.clear()
@@ -359,4 +443,5 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
             "walk_center_err_median_px": float(np.median(err)) if err else None,
             "walk_seen_share": round(len(err) / max(n_new, 1), 3),
             "walk_missed_fully_visible": int(missed),
+            **_label_error_summary(label_err),
             "collisions": len(world.collisions)}

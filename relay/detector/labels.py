@@ -286,3 +286,97 @@ def headings_from_track(centres: np.ndarray, stamps: np.ndarray, straight_mask: 
             continue
         out[i] = math.atan2(d[1], d[0])
     return out
+
+
+def headings_from_segments(centres: np.ndarray, stamps: np.ndarray, straight_mask: np.ndarray,
+                           min_frames: int = 6, min_span_px: float = 8.0,
+                           max_resid_px: float = 1.5, max_turn_deg: float = 6.0,
+                           max_gap_factor: float = 2.5) -> np.ndarray:
+    """Image-space heading labels (rad) from whole straight runs of a track.
+
+    Same inputs and output as :func:`headings_from_track`. A robot driving straight on the
+    floor moves along a 3-D line, and a pinhole camera maps a line to a line, so its image
+    heading is one constant along the whole run. Each run of consecutive frames that are
+    seen, straight and evenly stamped gets one robust line fit (total least squares, points
+    more than 3 robust sigmas off the line dropped, refitted), signed by time order; every
+    inlier frame of the run is labelled with it. Fitting dozens of frames instead of a short
+    window divides the effect of detection noise on the label by the run's length.
+
+    A run is rejected when it has fewer than ``min_frames`` inliers, its inliers span less
+    than ``min_span_px`` along the line, their RMS distance from it exceeds
+    ``max_resid_px``, or the directions of its two halves differ by more than
+    ``max_turn_deg`` (it was not straight after all, e.g. a collision turned it).
+    """
+    c = np.asarray(centres, np.float64)
+    t = np.asarray(stamps, np.float64)
+    s = np.asarray(straight_mask, bool)
+    n = len(c)
+    if c.shape != (n, 2) or t.shape != (n,) or s.shape != (n,):
+        raise ValueError(f"centres (N, 2), stamps (N,), straight_mask (N,); got {c.shape}, "
+                         f"{t.shape}, {s.shape}")
+    if min_frames < 3:
+        raise ValueError(f"min_frames: must be >= 3, got {min_frames}")
+    out = np.full(n, np.nan)
+    if n < min_frames:
+        return out
+    good = s & np.isfinite(c).all(1)
+    dt = np.diff(t)
+    med = float(np.median(dt)) if dt.size else 0.0
+    if med <= 0:
+        return out
+    # A run breaks at a frame that is not good or at a stamp gap.
+    brk = np.r_[True, dt > max_gap_factor * med] | ~good
+    cos_turn = math.cos(math.radians(max_turn_deg))
+    i = 0
+    while i < n:
+        if not good[i]:
+            i += 1
+            continue
+        j = i + 1
+        while j < n and not brk[j]:
+            j += 1
+        idx = np.arange(i, j)
+        i = j
+        if len(idx) < min_frames:
+            continue
+        d, inl = _robust_line(c[idx])
+        keep = idx[inl]
+        if len(keep) < min_frames:
+            continue
+        p = c[keep]
+        along = (p - p.mean(0)) @ d
+        if np.dot(p[-1] - p[0], d) < 0:
+            d, along = -d, -along
+        if along.max() - along.min() < min_span_px:
+            continue
+        resid = (p - p.mean(0)) @ np.array([-d[1], d[0]])
+        if math.sqrt(float(np.mean(resid ** 2))) > max_resid_px:
+            continue
+        h = len(keep) // 2
+        if h >= 3:
+            d1, _ = _robust_line(p[:h], iterations=0)
+            d2, _ = _robust_line(p[h:], iterations=0)
+            if abs(float(np.dot(d1, d2))) < cos_turn:
+                continue
+        out[keep] = math.atan2(d[1], d[0])
+    return out
+
+
+def _robust_line(p: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Unit direction of the total-least-squares line through points (M, 2), and the inlier
+    mask after ``iterations`` rounds of dropping points > 3 robust sigmas (>= 0.5 px) off."""
+    inl = np.ones(len(p), bool)
+    d = np.array([1.0, 0.0])
+    for it in range(iterations + 1):
+        q = p[inl]
+        if len(q) < 2:
+            break
+        m = q.mean(0)
+        _, _, vt = np.linalg.svd(q - m, full_matrices=False)
+        d = vt[0]
+        if it == iterations:
+            break
+        r = np.abs((p - m) @ np.array([-d[1], d[0]]))
+        sigma = 1.4826 * float(np.median(r[inl]))
+        inl = r <= max(3.0 * sigma, 0.5)
+    return d, inl

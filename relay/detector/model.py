@@ -12,6 +12,10 @@ Three small CNNs, trained per camera from scratch (no downloaded weights):
 3. :class:`CropNet` as orientation estimator on the refined box crop: image heading as
    ``n_bins`` (36) bin classification plus a per-bin residual, after Ruiz et al.,
    "Fine-grained head pose estimation without keypoints" (HopeNet), with circular bins.
+   Its crop shows the robot on neutral grey: the camera is fixed, so the empty scene
+   (median of frames without the robot, stored in the checkpoint) is subtracted
+   (:func:`mask_crop`). The heading is the mean of the estimates for the crop and for its
+   mirror image.
 
 Conventions: frames are BGR uint8 HxWx3 at the camera's resolution; pixels u right, v down,
 centres at integers; boxes (x0, y0, x1, y1) continuous px; heading atan2(dv, du) radians.
@@ -40,7 +44,7 @@ from torch import nn
 from relay.atomic import write_atomic
 
 CHECKPOINT_FORMAT = "robot-relay-detector"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the background image in the state dict
 
 
 class DetectorError(RuntimeError):
@@ -63,8 +67,13 @@ class DetectorConfig:
     coarse_margin: float = 1.4  # refiner crop side = coarse_margin * box max side + pad
     orient_margin: float = 1.25  # orientation crop side = orient_margin * max side + pad
     crop_pad: float = 8.0  # px, added to crop sides (small boxes need context)
-    heat_threshold: float = 0.25  # PositionNet peak below this -> not seen
+    heat_threshold: float = 0.1  # PositionNet peak below this -> not seen (the refiner's
+    # objectness rejects false peaks, so this is low: far robots on unseen floor peak low)
     obj_threshold: float = 0.5  # refiner objectness below this -> not seen
+    orient_mask: bool = True  # orientation sees the robot on grey (background subtracted)
+    orient_mirror: bool = True  # average the heading of the crop and of its mirror image
+    mask_lo: float = 6.0  # grey levels of |frame - background| where the mask starts ...
+    mask_hi: float = 18.0  # ... and where it is fully on
 
     def validate(self) -> None:
         if self.frame_w % self.in_w or self.frame_h % self.in_h:
@@ -170,6 +179,20 @@ class DetectorModel(nn.Module):
         self.position = PositionNet(cfg)
         self.refiner = CropNet(cfg, REFINE_OUT)
         self.orientation = CropNet(cfg, 2 * cfg.n_bins)  # bin logits, bin residuals
+        # The empty scene (BGR uint8, HxWx3) for background subtraction; a buffer so that it
+        # travels in the checkpoint's state dict. All zero until set_background().
+        self.register_buffer("background", torch.zeros(cfg.frame_h, cfg.frame_w, 3,
+                                                       dtype=torch.uint8))
+
+    def set_background(self, image: np.ndarray) -> None:
+        cfg = self.cfg
+        if image.shape != (cfg.frame_h, cfg.frame_w, 3) or image.dtype != np.uint8:
+            raise DetectorError(f"background: expected uint8 {cfg.frame_h}x{cfg.frame_w}x3, "
+                                f"got {image.dtype} {image.shape}")
+        self.background.copy_(torch.from_numpy(np.ascontiguousarray(image)))
+
+    def background_image(self) -> np.ndarray:
+        return self.background.numpy()
 
 
 # -- image preparation (shared by training and inference) -------------------------------
@@ -205,6 +228,34 @@ def crop_window(box: np.ndarray | tuple, margin: float, pad: float) -> tuple[flo
     x0, y0, x1, y1 = (float(b) for b in box)
     side = margin * max(x1 - x0, y1 - y0) + pad
     return (x0 + x1) / 2, (y0 + y1) / 2, side
+
+
+def mask_crop(crop: np.ndarray, bg_crop: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """The robot of a crop on neutral grey: pixels that differ from the empty scene kept.
+
+    The orientation estimator sees no background, so it cannot learn "this patch of floor
+    -> the heading the walk usually had here" (walks cross each place in few directions)
+    and must read the robot itself. Exposure flicker is removed first: the crop's gain
+    against the background is the ratio of their median brightness (the robot covers less
+    than half of the crop). The mask ramps from ``mask_lo`` to ``mask_hi`` grey levels of difference
+    and is dilated by a pixel so the silhouette edge survives.
+    """
+    f = crop.astype(np.float32)
+    b = bg_crop.astype(np.float32)
+    gain = float(np.median(f.sum(2) + 1.0) / max(np.median(b.sum(2) + 1.0), 1.0))
+    diff = np.abs(f - gain * b).max(2)
+    m = np.clip((diff - cfg.mask_lo) / max(cfg.mask_hi - cfg.mask_lo, 1e-3), 0.0, 1.0)
+    m = cv2.dilate(m, np.ones((3, 3), np.uint8))[..., None]
+    return (f * m + 128.0 * (1.0 - m)).astype(np.uint8)
+
+
+def orientation_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
+                     side: float, cfg: DetectorConfig) -> np.ndarray:
+    """The orientation estimator's input crop (masked when the config says so)."""
+    crop = crop_square(frame, cu, cv_, side, cfg.crop)
+    if cfg.orient_mask and background is not None:
+        crop = mask_crop(crop, crop_square(background, cu, cv_, side, cfg.crop), cfg)
+    return crop
 
 
 def bin_centres(n_bins: int) -> np.ndarray:
@@ -299,12 +350,24 @@ class Detector:
         heading = None
         if with_heading:
             ou, ov, oside = crop_window(bbox, cfg.orient_margin, cfg.crop_pad)
-            ocrop = crop_square(frame, ou, ov, oside, cfg.crop)
-            heading = float(decode_heading(self.model.orientation(to_tensor(ocrop)[None]),
-                                           cfg.n_bins)[0])
+            bg = self.model.background_image()
+            ocrop = orientation_crop(frame, bg if bg.any() else None, ou, ov, oside, cfg)
+            heading = self._heading(ocrop)
         return DetectorOutput(True, tuple(float(b) for b in bbox),
                               (float(center[0]), float(center[1])), heading,
                               float(min(max(score, 0.0), 1.0)), {"peak": peak, "obj": obj})
+
+    def _heading(self, crop: np.ndarray) -> float:
+        """Heading (rad) of an orientation crop; with ``orient_mirror`` the mean direction of
+        the crop's estimate and its mirror image's (mirroring maps heading a to pi - a)."""
+        cfg = self.cfg
+        if not cfg.orient_mirror:
+            x = to_tensor(crop)[None]
+            return float(decode_heading(self.model.orientation(x), cfg.n_bins)[0])
+        x = to_tensor(np.stack([crop, crop[:, ::-1]]))
+        a, b = decode_heading(self.model.orientation(x), cfg.n_bins).tolist()
+        b = math.pi - b
+        return math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))
 
     def detection(self, frame: np.ndarray, cam: str, seq: int, stamp_ns: int) -> Any:
         """:class:`relay.messages.Detection` for one frame (seen or not), stamped as given."""

@@ -6,19 +6,29 @@ small shifts and scales, horizontal flips with labels flipped), a held-out split
 contiguous frames (the last ``val_fraction`` of every chunk: neighbouring frames are near
 copies, so a random split would leak), evaluation every ``eval_every`` steps, early
 stopping after ``patience`` evaluations without improvement (the best weights are kept),
-and a time budget. Progress goes to a callback ``(stage, step, total, info)``; the default
-prints one line per evaluation.
+and a budget of CPU time. Progress goes to a callback ``(stage, step, total, info)``; the
+default prints one line per evaluation.
 
 The PositionNet is fully convolutional, so it is trained on ``patch`` x ``patch`` patches
 of the downscaled frame (a third of the pixels of a whole frame per sample) and applied to
 whole frames.
+
+The orientation estimator learns from the walk's heading-from-motion labels
+(:func:`relay.detector.labels.headings_from_segments`, one robust line fit per straight
+run: labels within a fraction of a degree of truth). A walk labels only as many distinct
+headings as it has straight runs, and each place of the view is crossed in few directions,
+so two things keep the estimator from memorising "this place -> that heading": its crops
+show the robot on grey (the empty scene subtracted, :func:`relay.detector.model.mask_crop`),
+and they are turned by up to ``orient_rotate_deg`` with the label turned alike. Its held-out
+set is whole straight runs.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +46,7 @@ from relay.detector.collect import (
     load_kind,
     unpack_jpegs,
 )
-from relay.detector.labels import headings_from_track, wrap_angle
+from relay.detector.labels import headings_from_segments, wrap_angle
 from relay.detector.model import (
     REFINE_OUT,
     Detector,
@@ -47,6 +57,8 @@ from relay.detector.model import (
     crop_window,
     decode_heading,
     downscale,
+    mask_crop,
+    orientation_crop,
     save_checkpoint,
     to_tensor,
 )
@@ -62,13 +74,14 @@ class TrainSettings:
     warmup_steps: int = 50
     weight_decay: float = 1e-4
     max_steps: int = 1500
-    max_seconds: float = 45.0  # s of wall time per model
+    max_seconds: float = 40.0  # s of CPU time of this process per model (see _Loop)
     eval_every: int = 100  # steps
     patience: int = 4  # evaluations without improvement before stopping
     val_fraction: float = 0.15
     patch: int = 80  # px of the downscaled frame per PositionNet training sample
     neg_share: float = 0.3  # share of position/refiner samples without the robot
     threads: int = 1
+    orient_rotate_deg: float = 45.0  # orientation crops turned by up to this (deg)
 
 
 def print_progress(stage: str, step: int, total: int, info: dict[str, float]) -> None:
@@ -113,10 +126,11 @@ class PositionData:
 
 @dataclass
 class OrientData:
-    frames: list[np.ndarray]
+    frames: Sequence[np.ndarray]  # full frames (a list, or JpegFrames)
     boxes: np.ndarray  # (N, 4) detected boxes, px
     heading: np.ndarray  # (N,) rad labels from motion
     val: np.ndarray
+    background: np.ndarray | None = None  # the empty scene, for masked crops
 
 
 def _split(n: int, frac: float) -> np.ndarray:
@@ -148,23 +162,88 @@ def position_data(root: Path, val_fraction: float) -> PositionData:
                         np.concatenate(boxes).astype(np.float64), np.concatenate(val))
 
 
-def orient_data(root: Path, val_fraction: float, **label_kw: Any) -> OrientData:
-    """Walk chunks with heading labels from motion (frames without a label dropped)."""
-    frames, boxes, heading, val = [], [], [], []
+def background_image(root: Path, max_frames: int = 41) -> np.ndarray:
+    """The empty scene of a fixed camera: per-pixel median of the negative frames (the robot
+    out of view), or, without negatives, of spin frames (the robot stands at several places,
+    so each pixel shows it in a minority of them)."""
+    pick: list[np.ndarray] = []
+    for kind in ("negatives", "spins"):
+        for ch in load_kind(root, kind):
+            n = len(ch["stamp_ns"])
+            step = max(1, n // 12) if kind == "spins" else 1
+            pick += [ch | {"_i": i} for i in range(0, n, step)]  # type: ignore[operator]
+        if len(pick) >= 9:
+            break
+    if not pick:
+        raise RuntimeError(f"{root}: no frames for the background")
+    sel = [pick[i] for i in np.linspace(0, len(pick) - 1, min(max_frames, len(pick))).round()
+           .astype(int)]
+    frames = [cv2.imdecode(c["jpeg"][c["jpeg_off"][c["_i"]]:c["jpeg_off"][c["_i"] + 1]],
+                           cv2.IMREAD_COLOR) for c in sel]
+    return np.median(np.stack(frames), axis=0).astype(np.uint8)
+
+
+class JpegFrames(Sequence):
+    """Frames of chunks kept as their JPEG bytes, decoded on access (same pixels as
+    :func:`relay.detector.collect.unpack_jpegs`)."""
+
+    def __init__(self) -> None:
+        self._blobs: list[np.ndarray] = []
+
+    def add(self, chunk: dict[str, np.ndarray], idx: np.ndarray) -> None:
+        data, off = chunk["jpeg"], chunk["jpeg_off"]
+        self._blobs += [data[off[i]:off[i + 1]].copy() for i in idx]
+
+    def __len__(self) -> int:
+        return len(self._blobs)
+
+    def __getitem__(self, i: int) -> np.ndarray:  # type: ignore[override] (no slices)
+        return cv2.imdecode(self._blobs[i], cv2.IMREAD_COLOR)
+
+
+def orient_data(root: Path, val_fraction: float, background: np.ndarray | None = None,
+                **label_kw: Any) -> OrientData:
+    """Walk chunks with heading labels from motion (frames without a label dropped).
+
+    The held-out split is whole straight runs, spread over the walk (``val_fraction`` of
+    the labelled frames): frames of one run share their label and look alike, so a split
+    inside a run would leak. Frames stay JPEG until used (:class:`JpegFrames`): training
+    reads each once (:func:`_orient_context`), and a long walk would not fit decoded.
+    """
+    frames: JpegFrames = JpegFrames()
+    boxes, heading, val = [], [], []
     for ch in load_kind(root, "walk"):
-        h = headings_from_track(ch["det_center"], ch["stamp_ns"], ch["straight"], **label_kw)
+        h = headings_from_segments(ch["det_center"], ch["stamp_ns"], ch["straight"],
+                                   **label_kw)
         keep = np.nonzero(np.isfinite(h))[0]
         if not keep.size:
             continue
-        f = unpack_jpegs(ch)
-        frames += [f[i] for i in keep]
+        frames.add(ch, keep)
         boxes.append(ch["det_box"][keep])
         heading.append(h[keep])
-        val.append(_split(len(keep), val_fraction))  # last labelled frames of the chunk
+        val.append(keep)
     if not frames:
         raise RuntimeError(f"{root}: no heading labels in the walk chunks")
     return OrientData(frames, np.concatenate(boxes).astype(np.float64),
-                      np.concatenate(heading), np.concatenate(val))
+                      np.concatenate(heading), np.concatenate(_run_split(val, val_fraction)),
+                      background)
+
+
+def _run_split(runs: list[np.ndarray], frac: float) -> list[np.ndarray]:
+    """Held-out masks, one per chunk, over its labelled frames: whole runs (arrays of
+    labelled frame indices) go to the held-out set while it holds less than ``frac`` of the
+    labelled frames seen so far, so it spreads over the walk."""
+    out, total, held = [], 0, 0
+    for keep in runs:
+        v = np.zeros(len(keep), bool)
+        starts = np.r_[0, np.nonzero(np.diff(keep) > 1)[0] + 1, len(keep)]
+        for a, b in itertools.pairwise(starts):
+            total += b - a
+            if held < frac * total - 0.5 * (b - a):
+                v[a:b] = True
+                held += b - a
+        out.append(v)
+    return out
 
 
 # -- loss helpers -------------------------------------------------------------------------------
@@ -179,12 +258,18 @@ def focal_loss(logit: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 class _Loop:
-    """Steps, evaluation, early stopping and time budget for one model."""
+    """Steps, evaluation, early stopping and time budget for one model.
+
+    The budget is CPU time of this process, not wall time: on a machine shared with other
+    work a model gets the same training as on an idle one (it only takes longer), and on an
+    idle machine with one thread the two are the same.
+    """
 
     def __init__(self, name: str, params: Any, s: TrainSettings, cb: Callback | None):
         self.name, self.s, self.cb = name, s, cb or print_progress
         self.opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay)
         self.t0 = time.perf_counter()
+        self.cpu0 = time.process_time()
 
     def run(self, module: torch.nn.Module, step_fn: Callable[[int], torch.Tensor],
             eval_fn: Callable[[], dict[str, float]], key: str) -> dict[str, float]:
@@ -193,7 +278,7 @@ class _Loop:
         step = 0
         for step in range(1, s.max_steps + 1):
             frac = min(1.0, max(step / s.max_steps,
-                                (time.perf_counter() - self.t0) / s.max_seconds))
+                                (time.process_time() - self.cpu0) / s.max_seconds))
             for g in self.opt.param_groups:
                 g["lr"] = s.lr * min(1.0, step / s.warmup_steps) * (
                     0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
@@ -219,7 +304,8 @@ class _Loop:
         if best_state is not None:
             module.load_state_dict(best_state)
         return {f"{self.name}_best_{key}": best, f"{self.name}_steps": step,
-                f"{self.name}_s": round(time.perf_counter() - self.t0, 1)}
+                f"{self.name}_s": round(time.perf_counter() - self.t0, 1),
+                f"{self.name}_cpu_s": round(time.process_time() - self.cpu0, 1)}
 
 
 # -- position net ---------------------------------------------------------------------------------
@@ -446,20 +532,61 @@ def _sides(data: PositionData, idx: np.ndarray, cfg: DetectorConfig) -> np.ndarr
 
 # -- orientation -------------------------------------------------------------------------------
 
+CONTEXT = 1.5  # orientation crops are cut from cached crops this much larger
+
+
+def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
+    """(N, m, m, 3) uint8 crops around every labelled box, CONTEXT times the orientation
+    crop's side at the same px per crop px, masked as at inference. Masking (a median and a
+    dilation per crop) is done once here instead of for every augmented sample."""
+    m = round(cfg.crop * CONTEXT)
+    out = np.empty((len(data.boxes), m, m, 3), np.uint8)
+    for i, box in enumerate(data.boxes):
+        cu, cv_, side = crop_window(box, cfg.orient_margin, cfg.crop_pad)
+        crop = crop_square(data.frames[i], cu, cv_, side * m / cfg.crop, m)
+        if cfg.orient_mask and data.background is not None:
+            bgc = crop_square(data.background, cu, cv_, side * m / cfg.crop, m)
+            crop = mask_crop(crop, bgc, cfg)
+        out[i] = crop
+    return out
+
+
 def _orient_batch(data: OrientData, idx: np.ndarray, cfg: DetectorConfig,
-                  rng: np.random.Generator, augment: bool
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  rng: np.random.Generator, augment: bool, context: np.ndarray | None = None,
+                  rotate: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Orientation crops (jittered in place, scale and mirror when augmenting) and labels.
+
+    With ``context`` (from :func:`_orient_context`) crops are resampled from the cached
+    larger crops, and also turned by up to ``rotate`` rad with the label turned alike: a
+    walk labels only as many distinct headings as it has straight runs, and small turns of
+    the (background-free) crop fill the gaps between them.
+    """
     n = cfg.crop
     imgs = np.empty((len(idx), n, n, 3), np.uint8)
     ang = np.empty(len(idx), np.float64)
     for b, i in enumerate(idx):
-        cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
         a = data.heading[i]
+        du = dv = rot = 0.0
+        zoom = 1.0
         if augment:
-            cu += rng.normal(0, 0.04) * side
-            cv_ += rng.normal(0, 0.04) * side
-            side *= math.exp(rng.normal(0, 0.06))
-        crop = crop_square(data.frames[i], cu, cv_, side, n)
+            du, dv = rng.normal(0, 0.04, 2)
+            zoom = math.exp(rng.normal(0, 0.06))
+            if context is not None:
+                rot = rng.uniform(-rotate, rotate)
+        if context is not None:
+            m = context.shape[1]
+            # Output px p shows context px q = mc + shift + zoom * R(-rot) (p - nc): the
+            # content turns by +rot, and so does its heading (u right, v down).
+            cr, sr = zoom * math.cos(rot), zoom * math.sin(rot)
+            lin = np.array([[cr, sr], [-sr, cr]])
+            t = np.array([du * n, dv * n]) + (m / 2 - 0.5) - lin @ np.full(2, n / 2 - 0.5)
+            crop = cv2.warpAffine(context[i], np.c_[lin, t], (n, n), flags=cv2.INTER_LINEAR |
+                                  cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            a += rot
+        else:
+            cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
+            crop = orientation_crop(data.frames[i], data.background, cu + du * side,
+                                    cv_ + dv * side, side * zoom, cfg)
         if augment and rng.random() < 0.5:
             crop = crop[:, ::-1]  # mirror: (du, dv) -> (-du, dv)
             a = math.pi - a
@@ -492,10 +619,12 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
     val = np.nonzero(data.val)[0]
     if not tr.size or not val.size:
         raise RuntimeError("orientation: need training and held-out labelled frames")
-    vx, va = _orient_batch(data, val, cfg, rng, augment=False)
+    context = _orient_context(data, cfg)
+    vx, va = _orient_batch(data, val, cfg, rng, augment=False, context=context)
 
     def step_fn(_step: int) -> torch.Tensor:
-        x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True)
+        x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
+                             math.radians(s.orient_rotate_deg))
         return _orient_loss(model.orientation(x), a, cfg.n_bins)
 
     def eval_fn() -> dict[str, float]:
@@ -530,6 +659,8 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     summary["collect_spins_s"] = round(time.perf_counter() - t0, 1)
     log(f"camera {cam}: spins + negatives in {summary['collect_spins_s']} s")
     model = DetectorModel(cfg)
+    background = background_image(root)
+    model.set_background(background)
     pdata = position_data(root, train.val_fraction)
     metrics: dict[str, Any] = {}
     metrics.update(train_position(model, pdata, train, cb))
@@ -538,7 +669,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     det = Detector(model, cam)
     summary.update(collect_walk(world, cam, root, det, collect))
     log(f"camera {cam}: walk of {collect.walk_frames} frames in {summary['walk_s']} s")
-    odata = orient_data(root, train.val_fraction)
+    odata = orient_data(root, train.val_fraction, background)
     summary["heading_labels"] = len(odata.heading)
     metrics.update(train_orientation(model, odata, train, cb))
     summary["install_s"] = round(time.perf_counter() - t0, 1)

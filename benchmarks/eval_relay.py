@@ -1,0 +1,273 @@
+"""The paper's experiment on the planner and relay, with perfect detections and an oracle graph.
+
+    .venv/bin/python benchmarks/eval_relay.py [--scenario default] [--runs 1] [--seed 0]
+        [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
+
+What it measures: the relay (operators/planner.py) and the in-camera controllers
+(operators/controller.py, one per camera) driving the simulated robot through the
+destination cycle, scored by relay/experiment.py against relay/human_baseline.py. What it
+does not: the learned parts. Detections are the simulator's truth (centre, image heading,
+box), the drivable masks are the simulator's, and the graph is an oracle: for every pair of
+cameras that both see the whole robot somewhere, an edge both ways at the co-visible floor
+point farthest from obstacles (the paper's rule, on true positions). Everything runs in this
+process in lockstep (the simulator's fast clock): frames of every camera each tick, commands
+acting 50 ms after they are published, the same operators and messages as on the bus.
+
+Per traversal: time = the controller's stop - the first command that moves the robot
+(turning included; message time, the pre-move computation excluded), pre-move = wall time
+of handling the goal: the route search, and the fields every controller builds for the Plan
+and for the first step (one after the other in this process; in parallel processes on the
+bus, so this is an upper bound), success = stopped within 5 px of the target with no
+collision. The human row: the shortest collision-free path between the destinations' floor
+points at the robot's limits, starting with the heading it arrived with
+(HumanBaseline.cycle_times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+
+from edge.sim.scenario import load_scenario
+from edge.sim.world import World
+from operators.controller import Controller, ControllerOperatorSettings
+from operators.planner import Planner, PlannerOperatorSettings
+from relay import config
+from relay.drivable import save_mask
+from relay.experiment import (
+    DESTINATION_CYCLE,
+    Destination,
+    Leg,
+    TraversalRecord,
+    run_protocol,
+)
+from relay.fakebus import OperatorHarness
+from relay.human_baseline import HumanBaseline
+from relay.keyexpr import intersects
+from relay.keys import Keys
+from relay.messages import CameraGraph, CmdVel, Detection, Goal, GraphUpdate, HandoverEdge
+
+K = Keys()
+R = "tb2"
+LATENCY_NS = 50_000_000
+SCAN_STEP_M = 0.3
+MIN_CLEARANCE_M = 0.35
+
+
+def full_view(world: World, cam: str) -> bool:
+    t = world.truth(cam)
+    return bool(t.visible and t.visible_fraction >= 0.999)
+
+
+def scan(world: World) -> list[tuple[float, float, float, frozenset[str]]]:
+    """Reachable floor points (x, y, clearance) and the cameras that see all of the robot."""
+    fm = world.floor_map
+    xs = np.arange(fm.x0 + SCAN_STEP_M / 2, fm.x0 + fm.res * fm.room.shape[1], SCAN_STEP_M)
+    ys = np.arange(fm.y0 + SCAN_STEP_M / 2, fm.y0 + fm.res * fm.room.shape[0], SCAN_STEP_M)
+    out = []
+    for x in xs:
+        for y in ys:
+            if not world.is_reachable(x, y):
+                continue
+            clearance = float(fm.clearance_at(np.array(x), np.array(y)))
+            if clearance < MIN_CLEARANCE_M:
+                continue
+            world.place_robot(float(x), float(y), 0.0)
+            cams = frozenset(c for c in world.camera_ids
+                             if world.pixel_of(c, x, y, occluded_ok=True) is not None
+                             and full_view(world, c))
+            if cams:
+                out.append((float(x), float(y), clearance, cams))
+    return out
+
+
+def oracle_graph(world: World, points) -> CameraGraph:
+    edges = []
+    ids = list(world.camera_ids)
+    for i, a in enumerate(ids):
+        for b in ids[i + 1:]:
+            both = [p for p in points if a in p[3] and b in p[3]]
+            if not both:
+                continue
+            x, y, _c, _cams = max(both, key=lambda p: p[2])
+            world.place_robot(x, y, 0.0)
+            pa, pb = world.truth(a).center, world.truth(b).center
+            edges += [HandoverEdge(a, b, pa, pb, len(both)), HandoverEdge(b, a, pb, pa, len(both))]
+    return CameraGraph(tuple(ids), tuple(edges), revision=1)
+
+
+class SimRunner:
+    """A :class:`relay.experiment.TraversalRunner` on an in-process World."""
+
+    def __init__(self, world: World, points, graph: CameraGraph, mask_dir: Path,
+                 field: str, linear_speed: float, log=print) -> None:
+        self.world, self.points, self.log = world, points, log
+        self.clock = lambda: world.time_ns / 1e9
+        self.planner = Planner(config.load(PlannerOperatorSettings, robot=R),
+                               clock=self.clock)
+        self.harnesses = [OperatorHarness(self.planner)]
+        for cam in world.camera_ids:
+            save_mask(mask_dir / f"{cam}.png", world.drivable_mask(cam),
+                      {"cam": cam, "prompt": [320, 400], "backend": "truth"})
+            self.harnesses.append(OperatorHarness(Controller(config.load(
+                ControllerOperatorSettings, robot=R, cam=(cam,), mask_dir=str(mask_dir),
+                field=field, linear_speed=linear_speed, wall_timeout_s=1e6),
+                clock=self.clock)))
+        self.pending: list[tuple[int, CmdVel]] = []
+        self.out: list = []
+        self.seq = 0
+        self.human = HumanBaseline(world.scenario)
+        self.human_row: list[float] | None = None
+        self.destinations: list[Destination] = []
+        self.publish(K.graph_update(), GraphUpdate(graph))
+
+    # --- wiring ------------------------------------------------------------------------------
+    def publish(self, key, msg) -> None:
+        queue = collections.deque([(key, msg)])
+        while queue:
+            key, msg = queue.popleft()
+            self.out.append(msg)
+            if isinstance(msg, CmdVel):
+                self.pending.append((self.world.time_ns + LATENCY_NS, msg))
+            for h in self.harnesses:
+                if any(intersects(s.key_expr, key) for s in h.ctx.subscriptions):
+                    queue.extend(h.send(key, msg))
+
+    def tick(self) -> None:
+        world = self.world
+        x, y, _th = world.robot_pose()
+        for cam in world.camera_ids:
+            t = world.truth(cam) if world.pixel_of(cam, x, y, occluded_ok=True) else None
+            if t is None or not t.visible:
+                det = Detection(cam, self.seq, world.time_ns, False)
+            else:
+                det = Detection(cam, self.seq, world.time_ns, True, t.bbox,
+                                tuple(map(float, t.center)), t.heading_img, 1.0, 640, 480,
+                                "truth")
+            self.publish(K.detection(cam), det)
+        self.seq += 1
+        frame_end = world.time_ns + round(1e9 / world.camera(world.camera_ids[0]).fps)
+        while world.time_ns < frame_end:
+            due = [c for ts, c in self.pending if ts <= world.time_ns]
+            self.pending = [(ts, c) for ts, c in self.pending if ts > world.time_ns]
+            for c in due:
+                world.set_command(c.v, c.w)
+            world.step(0.01)
+
+    # --- the protocol ------------------------------------------------------------------------
+    def choose_destinations(self, cycle, rng: random.Random) -> list[Destination]:
+        out = []
+        for i, cam in enumerate(cycle):
+            options = sorted(p for p in self.points if cam in p[3] and p[2] >= 0.45)
+            if not options:
+                raise SystemExit(f"camera {cam} sees no free floor point")
+            x, y, _c, _cams = rng.choice(options)
+            self.world.place_robot(x, y, rng.uniform(-math.pi, math.pi))
+            u, v = self.world.truth(cam).center
+            out.append(Destination(i, cam, float(u), float(v), (x, y)))
+        self.destinations = out
+        return out
+
+    def place_at(self, destination: Destination) -> None:
+        self.world.place_robot(*destination.world, 0.0)
+        self.tick()  # the cameras see it there before the first goal
+
+    def traverse(self, leg: Leg) -> TraversalRecord:
+        world, dst = self.world, leg.dst
+        collisions0 = len(world.collisions)
+        self.out.clear()
+        goal_id = f"r{leg.run}-{leg.index}"
+        started = time.perf_counter()
+        # Synchronous here: the planner plans, every controller handles the Plan and the step
+        # goal (building their fields) before this returns.
+        self.publish(K.traverse(R), Goal(R, dst.cam, dst.u, dst.v, goal_id, world.time_ns))
+        premove_s = time.perf_counter() - started
+        first_move_ns = None
+        end = world.time_ns + 300_000_000_000
+        final = None
+        while final is None and world.time_ns < end:
+            if first_move_ns is None:
+                moving = [m for m in self.out
+                          if isinstance(m, CmdVel) and (m.v, m.w) != (0.0, 0.0)]
+                if moving:
+                    first_move_ns = moving[0].stamp_ns
+            self.out.clear()
+            self.tick()
+            outcomes = self.planner.relay.outcomes
+            if outcomes and outcomes[-1].goal_id == goal_id:
+                final = outcomes[-1]
+        for _ in range(10):  # let the last zero command act before scoring the position
+            self.tick()
+        if final is None:
+            raise SystemExit(f"traversal {leg.label} of run {leg.run} never ended")
+        truth = world.truth(dst.cam)
+        error = math.dist(truth.center, (dst.u, dst.v)) if truth.visible else None
+        start_ns = first_move_ns if first_move_ns is not None else final.start_ns
+        record = TraversalRecord(
+            leg.run, leg.index, leg.src.cam, leg.dst.cam, final.state,
+            max(0.0, (final.end_ns - start_ns) / 1e9), final.reason, error,
+            len(world.collisions) - collisions0, premove_s, final.handovers,
+            final.replans)
+        self.log(f"run {leg.run} {leg.label}: {final.state} {final.reason} "
+                 f"{record.traversal_s:.1f} s, error {error if error is None else round(error, 1)}"
+                 f" px, {record.collisions} collision(s), {final.handovers} handover(s) via "
+                 f"{'>'.join(final.cameras)}, pre-move {1e3 * record.premove_s:.0f} ms"
+                 + (f" ({final.detail})" if final.state != "succeeded" else ""))
+        return record
+
+    def human_time_s(self, src: Destination, dst: Destination) -> float:
+        if self.human_row is None:
+            self.human_row = self.human.cycle_times(self.destinations)
+        return self.human_row[src.index]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default="default")
+    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cycle", nargs="*", default=list(DESTINATION_CYCLE))
+    ap.add_argument("--field", default="geodesic", choices=("geodesic", "potential"))
+    ap.add_argument("--linear-speed", type=float,
+                    help="controllers' cruise speed (m/s; default: the robot's maximum, the "
+                         "speed the human baseline drives at)")
+    ap.add_argument("--csv")
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+
+    world = World(load_scenario(args.scenario))
+    unknown = set(args.cycle) - set(world.camera_ids)
+    if unknown:
+        print(f"eval_relay: error: cameras {sorted(unknown)} are not in {args.scenario}",
+              file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    points = scan(world)
+    graph = oracle_graph(world, points)
+    print(f"oracle graph ({time.perf_counter() - t0:.0f} s to scan): "
+          + ", ".join(sorted(f"{e.src}>{e.dst}" for e in graph.edges)), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        speed = args.linear_speed or world.scenario.robot.max_linear
+        print(f"controllers cruise at {speed:g} m/s, {args.field} field", flush=True)
+        runner = SimRunner(world, points, graph, Path(tmp), args.field, speed,
+                           log=lambda s: print(s, flush=True))
+        result = run_protocol(runner, cycle=args.cycle, runs=args.runs, seed=args.seed)
+    print()
+    print(result.table_text())
+    result.write(args.csv, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

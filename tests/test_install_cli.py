@@ -1,0 +1,447 @@
+"""`relay install`: argument errors, a resumable tiny simulated install, Ctrl-C, and the
+real-camera path (record a spin from the network, train from a hand-made label file)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from edge.sim.scenario import SCENARIO_DIR, load_scenario
+from edge.sim.world import World
+from relay import cli, install
+from relay import messages as m
+from relay.detector.collect import chunks
+from relay.detector.model import DetectorOutput, load_checkpoint
+from relay.install import ProgressBar
+from relay.keys import Keys
+
+K = Keys()
+# Small enough for seconds, large enough that the walk's detector sees the robot.
+TINY = ["--collect", "n_spins=3", "--collect", "spin_turns=0.4", "--collect", "n_negatives=20",
+        "--collect", "walk_frames=300", "--collect", "chunk_frames=150",
+        "--train", "max_steps=20", "--train", "batch=8", "--train", "eval_every=10",
+        "--train", "patience=10"]
+
+
+class TruthDetector:
+    """Test double for the walk's detector: the simulator's truth (tests only), so that the
+    orchestration is tested without the minutes of training a walk-worthy detector takes."""
+
+    def __init__(self, world, cam):
+        self.world, self.cam = world, cam
+
+    def detect(self, frame, with_heading=True):
+        t = self.world.truth(self.cam)
+        if not t.visible:
+            return DetectorOutput(False)
+        return DetectorOutput(True, t.bbox, t.center, None, 1.0)
+
+
+def walk_on_truth(monkeypatch, scenario="default"):
+    """The installer's world, and walks driven by its truth instead of the tiny detector."""
+    import relay.detector.model as model
+
+    world = World(load_scenario(SCENARIO_DIR / f"{scenario}.json5"))
+    monkeypatch.setattr(install.Installer, "world", lambda self: world)
+    monkeypatch.setattr(model, "Detector", lambda _model, cam: TruthDetector(world, cam))
+    return world
+
+
+def relay_install(capsys, *args: str) -> tuple[int, str, str]:
+    code = cli.main(["install", *args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("args, text", [
+    ([], "usage: relay install"),
+    (["camera"], "the following arguments are required: camera"),
+    (["spins"], "the following arguments are required: --camera"),
+    (["camera", "99"], "unknown camera '99' in scenario 'default'"),
+    (["camera", "a/b"], "invalid camera id 'a/b'"),
+    (["camera", "7", "--scenario", "nowhere"], "scenario 'nowhere' is neither a file"),
+    (["camera", "7", "--collect", "n_spins"], "--collect 'n_spins': expected KEY=VALUE"),
+    (["camera", "7", "--collect", "bogus=1"], "--collect bogus: unknown setting"),
+    (["camera", "7", "--train", "max_steps=many"], "--train max_steps: expected int"),
+    (["camera", "7", "--collect", "n_spins=0"], "--collect n_spins: must be > 0"),
+    (["train", "--camera", "7"], "camera 7: nothing collected"),
+    (["train", "--camera", "7", "--labels", "missing.json"], "no such label file"),
+    (["walk", "--camera", "7"], "step 'position' is not complete; run `relay install train"),
+    (["record-spin", "--camera", "7", "--frames", "1"], "a spin needs at least 2 frames"),
+    (["walk", "--camera", "7", "--robot", "r1"], "--robot needs a walk boundary"),
+    (["walk", "--camera", "7", "--mask", "m.png"], "--mask and --boundary are for the walk"),
+    (["walk", "--camera", "7", "--robot", "r/1", "--boundary", "b.json"], "invalid robot id"),
+])
+def test_argument_errors_are_one_line_and_non_zero(capsys, tmp_path, monkeypatch, args, text):
+    monkeypatch.chdir(tmp_path)
+    code, _out, err = relay_install(capsys, *args, *(["--dir", "d"] if len(args) > 1 else []))
+    assert code == 2
+    assert text in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_file_in_place_of_the_install_dir_is_refused(capsys, tmp_path):
+    (tmp_path / "f").write_text("x")
+    code, _, err = relay_install(capsys, "camera", "7", "--dir", str(tmp_path / "f"))
+    assert code == 2 and "not a directory" in err
+
+
+def _mtimes(paths):
+    return {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in paths}
+
+
+def test_interrupted_install_keeps_its_data_and_the_rerun_reuses_completed_steps(
+        capsys, tmp_path, monkeypatch):
+    walk_on_truth(monkeypatch)
+    d = str(tmp_path)
+    root = tmp_path / "data" / "7"
+    import relay.detector.train as train
+
+    def interrupted(*_a, **_k):
+        raise KeyboardInterrupt  # Ctrl-C while the refiner trains
+
+    with monkeypatch.context() as patch:
+        patch.setattr(train, "train_refiner", interrupted)
+        code, out, err = relay_install(capsys, "camera", "7", "--dir", d, *TINY)
+    assert code == 130
+    assert err.strip().splitlines()[-1].startswith("relay install: interrupted;")
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["steps"]["spins"]["done"] and not manifest["steps"]["position"]["done"]
+    spins = chunks(root, "spins") + chunks(root, "negatives")
+    assert len(spins) == 4 and not (root / "position.pt").exists()
+    before = _mtimes(spins)
+
+    code, out, err = relay_install(capsys, "camera", "7", "--dir", d, *TINY)
+    assert code == 0, err
+    assert "camera 7: spins: complete, reused" in out
+    assert _mtimes(chunks(root, "spins") + chunks(root, "negatives")) == before
+    assert "position" in err and "walk" in err and "orientation" in err  # progress bars
+    ck = load_checkpoint(tmp_path / "models" / "7.pt")
+    assert ck.camera_id == "7" and ck.data_summary["stages"] == install.STAGES_ALL
+    assert ck.data_summary["heading_labels"] > 0
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert all(manifest["steps"][s]["done"] for s in ("spins", "position", "walk",
+                                                      "orientation"))
+    model = (tmp_path / "models" / "7.pt").read_bytes()
+
+    code, out, _ = relay_install(capsys, "camera", "7", "--dir", d, *TINY)
+    assert code == 0
+    assert [line.split(": ")[1] for line in out.splitlines() if "reused" in line] == [
+        "spins", "position", "walk", "orientation"]
+    assert (tmp_path / "models" / "7.pt").read_bytes() == model
+
+    # Other collection settings would mix two datasets: refused, nothing touched.
+    code, _, err = relay_install(capsys, "spins", "--camera", "7", "--dir", d, *TINY,
+                                 "--collect", "n_spins=4")
+    assert code == 2 and "other settings (n_spins 3 -> 4)" in err
+    # Damaged outputs are not reused: a lost walk chunk is collected again.
+    chunks(root, "walk")[-1].unlink()
+    code, out, _ = relay_install(capsys, "walk", "--camera", "7", "--dir", d, *TINY)
+    assert code == 0 and "walk: 300 frames (150 new)" in out
+
+
+def test_install_all_installs_every_camera_of_the_scenario(capsys, tmp_path, monkeypatch):
+    world = walk_on_truth(monkeypatch, "two_rooms")
+    smaller = ["--collect", "n_spins=2", "--collect", "spin_turns=0.3", "--collect",
+               "n_negatives=10", "--collect", "walk_frames=200", "--collect", "chunk_frames=200",
+               "--train", "max_steps=10", "--train", "batch=8", "--train", "eval_every=10"]
+    code, out, err = relay_install(capsys, "all", "--scenario", "two_rooms", "--dir",
+                                   str(tmp_path), *smaller)
+    assert code == 0, err
+    for cam in world.camera_ids:
+        assert load_checkpoint(tmp_path / "models" / f"{cam}.pt").camera_id == cam
+        assert f"camera {cam}: installed" in out
+
+
+def test_ctrl_c_stops_a_collection_cleanly_and_the_rerun_continues(children, tmp_path,
+                                                                    capsys):
+    args = ["spins", "--camera", "7", "--dir", str(tmp_path), "--collect", "n_spins=4",
+            "--collect", "spin_turns=1.0", "--collect", "n_negatives=10"]
+    proc = children.relay("install", *args)
+    assert children.wait_for(proc, "] 1/4", timeout=60)  # the first spin is on disk
+    proc.send_signal(signal.SIGINT)
+    text = children.output(proc)
+    assert proc.returncode == 130, text
+    assert "relay install: interrupted;" in text and "Traceback" not in text
+    root = tmp_path / "data" / "7"
+    kept = chunks(root, "spins")
+    assert 1 <= len(kept) < 4
+    for p in kept:
+        install.validate_chunk(p, ("boxes", "centers"))
+    assert not list(root.glob(".*.tmp"))  # no half-written file left behind
+    before = _mtimes(kept)
+    code, out, _ = relay_install(capsys, *args)
+    assert code == 0
+    assert f"4 spins ({4 - len(kept)} new)" in out
+    assert {k: v for k, v in _mtimes(chunks(root, "spins")).items() if k in before} == before
+
+
+def test_progress_bar_redraws_one_line_on_a_terminal_and_prints_lines_otherwise():
+    class Stream:
+        def __init__(self, tty):
+            self.text, self.tty = "", tty
+
+        def write(self, s):
+            self.text += s
+
+        def flush(self):
+            pass
+
+        def isatty(self):
+            return self.tty
+
+    now = [0.0]
+    tty, plain = Stream(True), Stream(False)
+    for stream in (tty, plain):
+        bar = ProgressBar(stream, width=10, interval_s=2.0, clock=lambda: now[0])
+        now[0] = 0.0
+        for step in range(1, 11):
+            now[0] += 0.5
+            bar("walk", step, 10, {"loss": 1.0, "err": 0.25})
+        bar.end()
+    assert tty.text.count("\r") == 10 and tty.text.count("\n") == 1
+    assert "[##########] 10/10" in tty.text and "err=0.25" in tty.text
+    assert "loss" not in tty.text
+    lines = plain.text.splitlines()
+    assert "\r" not in plain.text and 2 <= len(lines) <= 4  # first, every 2 s, last
+    assert lines[0].startswith("walk") and "10/10" in lines[-1]
+
+
+# -- the real-camera path -------------------------------------------------------------------------
+
+W, H = 160, 120
+BACKGROUND = np.random.default_rng(5).integers(60, 110, (H, W, 3), dtype=np.uint8)
+
+
+def robot_frame(center, heading):
+    """The empty scene with a white disc and a dark nose: a stand-in robot."""
+    img = BACKGROUND.copy()
+    if center is not None:
+        u, v = (round(c) for c in center)
+        cv2.circle(img, (u, v), 9, (235, 235, 235), -1)
+        nose = (round(u + 7 * np.cos(heading)), round(v + 7 * np.sin(heading)))
+        cv2.circle(img, nose, 3, (20, 20, 120), -1)
+    return img
+
+
+def jpeg(img) -> bytes:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    return buf.tobytes()
+
+
+def record(make_bus, router, tmp_path, images, cam="c1"):
+    """`relay install record-spin` in a thread while a camera publishes ``images``."""
+    publisher = make_bus()
+    result: list[int] = []
+    worker = threading.Thread(target=lambda: result.append(install.main([
+        "record-spin", "--camera", cam, "--dir", str(tmp_path), "--frames", str(len(images)),
+        "--timeout-s", "10", "--connect", router.endpoint, "--mode", "client"])))
+    worker.start()
+    try:
+        assert publisher.wait_for_subscribers(K.frame(cam), 20)
+        for seq, img in enumerate(images):
+            publisher.publish(K.frame(cam), m.encode(m.Frame(cam, seq, 10**8 * seq, W, H,
+                                                             jpeg(img))), latest_only=False)
+    finally:
+        worker.join(30)
+    assert result == [0]
+
+
+SPINS = [((40.0, 40.0), 12), ((110.0, 80.0), 12), ((70.0, 95.0), 12)]
+
+
+def box(c):
+    return [c[0] - 9.5, c[1] - 9.5, c[0] + 9.5, c[1] + 9.5]
+
+
+def record_and_label(make_bus, router, tmp_path):
+    """Three recorded spins and an empty scene, and their hand-made label file."""
+    for center, n in SPINS:
+        record(make_bus, router, tmp_path, [robot_frame(center, 2 * np.pi * i / n)
+                                            for i in range(n)])
+    record(make_bus, router, tmp_path, [robot_frame(None, 0)] * 6)  # nobody in view
+    doc = {"version": 1, "camera": "c1", "width": W, "height": H,
+           "spins": [{"frames": list(range(12 * k, 12 * k + 12)), "first_box": box(c),
+                      "last_box": box(c)} for k, (c, _) in enumerate(SPINS)],
+           "negatives": list(range(36, 42))}
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps(doc))
+    return labels, doc
+
+
+TRAIN_TINY = ["--train", "max_steps=40", "--train", "eval_every=20", "--train", "batch=8"]
+
+
+def test_record_spins_then_train_from_a_hand_made_label_file(make_bus, router, tmp_path,
+                                                             capsys):
+    spins = SPINS
+    for center, n in spins:
+        record(make_bus, router, tmp_path, [robot_frame(center, 2 * np.pi * i / n)
+                                            for i in range(n)])
+    record(make_bus, router, tmp_path, [robot_frame(None, 0)] * 6)  # nobody in view
+    out = capsys.readouterr().out
+    assert "recorded 12 frames" in out and "label-file frame indices 12..23" in out
+    rec = chunks(tmp_path / "data" / "c1" / "recorded", "spin")
+    assert len(rec) == 4
+    # One more spin as image files beside the label file (the other way to give frames).
+    files = []
+    for i in range(8):
+        name = f"extra_{i}.png"
+        cv2.imwrite(str(tmp_path / name), robot_frame((120.0, 30.0), i))
+        files.append(name)
+
+    doc = {"version": 1, "camera": "c1", "width": W, "height": H,
+           "spins": [{"frames": list(range(12 * k, 12 * k + 12)), "first_box": box(c),
+                      "last_box": box(c)} for k, (c, _) in enumerate(spins)]
+           + [{"frames": files, "first_box": box((120, 30)), "last_box": box((120, 30)),
+               "first_center": [120, 30], "last_center": [120, 30]}],
+           "negatives": list(range(36, 42))}
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps(doc))
+    args = ["train", "--camera", "c1", "--labels", str(labels), "--dir", str(tmp_path),
+            *TRAIN_TINY]
+    code, out, err = relay_install(capsys, *args)
+    assert code == 0, err
+    assert "4 labelled spins (44 frames), 6 without the robot" in out and "position only" in out
+    ck = load_checkpoint(tmp_path / "models" / "c1.pt")
+    assert ck.camera_id == "c1" and (ck.config.frame_w, ck.config.frame_h) == (W, H)
+    assert ck.data_summary["stages"] == install.STAGES_POSITION
+    spin0 = np.load(tmp_path / "data" / "c1" / "spins_000.npz")
+    np.testing.assert_allclose(spin0["centers"], np.tile([40.0, 40.0], (12, 1)))
+    assert bytes(spin0["jpeg"][spin0["jpeg_off"][0]:spin0["jpeg_off"][1]]) == jpeg(
+        robot_frame((40.0, 40.0), 0.0))  # frames kept as received, not re-encoded
+
+    code, out, _ = relay_install(capsys, *args)
+    assert code == 0 and "labels: complete, reused" in out and "position: complete, reused" in out
+
+
+@pytest.mark.parametrize("change, text", [
+    ({"camera": "c2"}, "labels of camera 'c2', not 'c1'"),
+    ({"spins": [{"frames": [0, 99], "first_box": [1, 1, 9, 9], "last_box": [1, 1, 9, 9]}]},
+     "spins[0].frames[1]: frame 99 does not exist (4 recorded frames)"),
+    ({"width": 320, "height": 240}, "labels for 320x240 px, the recordings are 160x120 px"),
+    ({"spins": [{"frames": [0, 1], "first_box": [5, 1, 2, 9], "last_box": [1, 1, 9, 9]}]},
+     "spins[0].first_box: needs x0 < x1"),
+])
+def test_label_file_errors_name_the_field(make_bus, router, tmp_path, capsys, change, text):
+    record(make_bus, router, tmp_path, [robot_frame((40.0, 40.0), i) for i in range(4)])
+    doc = {"version": 1, "camera": "c1", "width": W, "height": H,
+           "spins": [{"frames": [0, 3], "first_box": [30, 30, 50, 50],
+                      "last_box": [30, 30, 50, 50]}], **change}
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps(doc))
+    capsys.readouterr()
+    code, _, err = relay_install(capsys, "train", "--camera", "c1", "--labels", str(labels),
+                                 "--dir", str(tmp_path))
+    assert code == 2 and text in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_record_spin_without_a_camera_times_out_with_one_line(router, tmp_path, capsys):
+    code, _, err = relay_install(capsys, "record-spin", "--camera", "c9", "--dir",
+                                 str(tmp_path), "--timeout-s", "0.3", "--connect",
+                                 router.endpoint, "--mode", "client")
+    assert code == 2 and "no frame of camera c9" in err and len(err.strip().splitlines()) == 1
+    assert not chunks(tmp_path / "data" / "c9" / "recorded", "spin")
+
+
+class DiscWorld:
+    """A robot in image space for the network walk: frames out, commands in, in lockstep."""
+
+    PX_PER_M = 30.0  # a robot 3 m away: 9 px/s at 0.3 m/s
+
+    def __init__(self):
+        self.u, self.v, self.heading = 80.0, 60.0, 0.3
+        self.commands: list[m.CmdVel] = []
+        self.track: list[tuple[float, float]] = []
+        self.changed = threading.Condition()
+
+    def on_cmd(self, _key, payload):
+        with self.changed:
+            self.commands.append(m.decode(payload, m.CmdVel))
+            self.changed.notify_all()
+
+    def detect(self, frame, with_heading=True):  # the walk's detector double (tests only)
+        c = (self.u, self.v)
+        return DetectorOutput(True, tuple(box(c)), c, None, 1.0)
+
+    def step(self, cmd: m.CmdVel, dt: float) -> None:
+        self.track.append((self.u, self.v))
+        self.heading += cmd.w * dt  # image heading; the sign convention does not matter here
+        self.u += cmd.v * dt * self.PX_PER_M * np.cos(self.heading)
+        self.v += cmd.v * dt * self.PX_PER_M * np.sin(self.heading)
+
+
+def test_walk_over_the_network_then_train_headings(make_bus, router, tmp_path, capsys,
+                                                   monkeypatch):
+    import relay.detector.model as model
+
+    labels, _ = record_and_label(make_bus, router, tmp_path)
+    assert install.main(["train", "--camera", "c1", "--labels", str(labels), "--dir",
+                         str(tmp_path), *TRAIN_TINY]) == 0
+    world = DiscWorld()
+    monkeypatch.setattr(model, "Detector", lambda _model, _cam: world)
+    boundary = tmp_path / "boundary.json"
+    boundary.write_text(json.dumps([[25, 20], [135, 20], [135, 100], [25, 100]]))
+    camera = make_bus()
+    camera.subscribe(K.cmd_vel("r1"), world.on_cmd)
+    result: list[int] = []
+    finished = threading.Event()
+
+    def walk():
+        result.append(install.main([
+            "walk", "--camera", "c1", "--robot", "r1", "--boundary", str(boundary), "--dir",
+            str(tmp_path), "--connect", router.endpoint, "--mode", "client", "--collect",
+            "walk_frames=400", "--collect", "chunk_frames=200"]))
+        finished.set()
+        with world.changed:
+            world.changed.notify_all()
+
+    walker = threading.Thread(target=walk)
+    walker.start()
+    try:
+        assert camera.wait_for_subscribers(K.frame("c1"), 20)
+        seq = 0
+        while not finished.is_set():  # one frame, then wait for its command, then move
+            stamp = 10**8 * (seq + 1)
+            camera.publish(K.frame("c1"), m.encode(m.Frame("c1", seq, stamp, W, H, jpeg(
+                robot_frame((world.u, world.v), world.heading)))), latest_only=False)
+            with world.changed:
+                world.changed.wait_for(lambda s=stamp: finished.is_set() or any(
+                    c.stamp_ns == s for c in world.commands), 30)
+            done = [c for c in world.commands if c.stamp_ns == stamp]
+            if not done:
+                break
+            world.step(done[0], 0.1)
+            seq += 1
+    finally:
+        walker.join(30)
+    assert result == [0]
+    assert seq == 405  # five frames for the frame rate, then the walk
+    moving = [c for c in world.commands if c.v > 0]
+    turning = [c for c in world.commands if c.w != 0]
+    assert moving and turning  # it drove straight and turned at the boundary
+    assert world.commands[-1].v == 0 and world.commands[-1].w == 0  # stopped at the end
+    track = np.array(world.track)
+    inside = (track[:, 0] >= 25) & (track[:, 0] <= 135) & (track[:, 1] >= 20) & (
+        track[:, 1] <= 100)
+    out_px = np.maximum.reduce([25 - track[:, 0], track[:, 0] - 135, 20 - track[:, 1],
+                                track[:, 1] - 100, np.zeros(len(track))])
+    # The walker turns when it finds itself outside (and tolerates a little after a turn).
+    assert inside.mean() > 0.3 and out_px.max() < 30, (inside.mean(), out_px.max())
+    root = tmp_path / "data" / "c1"
+    assert [install.validate_chunk(p, ("straight",)) for p in chunks(root, "walk")] == [200,
+                                                                                        200]
+    monkeypatch.undo()
+    capsys.readouterr()
+    code, out, err = relay_install(capsys, "train", "--camera", "c1", "--dir", str(tmp_path),
+                                   *TRAIN_TINY)
+    assert code == 0, err
+    assert "position: complete, reused" in out and "position + heading" in out
+    ck = load_checkpoint(tmp_path / "models" / "c1.pt")
+    assert ck.data_summary["stages"] == install.STAGES_ALL and ck.data_summary[
+        "heading_labels"] > 0

@@ -1,0 +1,388 @@
+"""The relay's decisions, through the planner operator on the fake bus (no network).
+
+The graph: 7 -> 5 -> 4 and 7 -> 8 -> 4 (two handovers either way; 5 wins the tie by name).
+Detections, the controllers' statuses and graph updates are fed by hand with message stamps.
+"""
+
+import pytest
+
+from operators.planner import Planner, PlannerOperatorSettings
+from relay import config
+from relay.fakebus import OperatorHarness
+from relay.keys import Keys
+from relay.messages import (
+    CameraGraph,
+    CmdVel,
+    Detection,
+    Goal,
+    GraphUpdate,
+    HandoverEdge,
+    Plan,
+    Status,
+)
+from relay.planner import failure_reason
+
+K = Keys()
+R = "tb2"
+S = 1_000_000_000
+POINTS = {("7", "5"): (100.0, 50.0), ("7", "8"): (20.0, 50.0), ("5", "4"): (60.0, 10.0),
+          ("8", "4"): (60.0, 90.0), ("5", "7"): (5.0, 5.0), ("8", "7"): (6.0, 6.0),
+          ("4", "5"): (7.0, 7.0), ("4", "8"): (8.0, 8.0)}
+TARGET = (30.0, 40.0)
+
+
+def graph(revision=1, unavailable=()):
+    edges = tuple(HandoverEdge(a, b, px, (0.0, 0.0), support=10) for (a, b), px in
+                  POINTS.items())
+    return CameraGraph(nodes=("4", "5", "7", "8"), edges=edges, revision=revision,
+                       unavailable=tuple(unavailable))
+
+
+class Clock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self):
+        return self.now
+
+
+def make(tmp_path=None, clock=None, **kw):
+    if tmp_path is not None:
+        kw["times_file"] = str(tmp_path / "times.json")
+    settings = config.load(PlannerOperatorSettings, robot=R, **kw)
+    return OperatorHarness(Planner(settings, clock=clock or Clock()))
+
+
+def det(cam, t, center=None):
+    if center is None:
+        return Detection(cam=cam, seq=int(t * 10), stamp_ns=int(t * S), seen=False)
+    u, v = center
+    return Detection(cam=cam, seq=int(t * 10), stamp_ns=int(t * S), seen=True,
+                     bbox=(u - 5, v - 5, u + 5, v + 5), center=center, heading=0.0, score=0.9)
+
+
+def ack(h, t):
+    """Answer the newest step like its controller would ("driving", its goal id)."""
+    steps = [g for g in of(h.outputs, Goal) if g.cam]
+    acked = h.__dict__.setdefault("acked", set())
+    if steps and steps[-1].goal_id not in acked:
+        acked.add(steps[-1].goal_id)
+        return h.send(K.status(R), Status(R, int(t * S), "driving", steps[-1].goal_id,
+                                          steps[-1].cam))
+    return []
+
+
+def see(h, t, answer=True, **centers):
+    """Detections of every camera at time t: seen where a centre is given (keys c4, c5...);
+    then the controller of a new step answers it (unless ``answer`` is False)."""
+    out = []
+    for cam in ("4", "5", "7", "8"):
+        out += h.send(K.detection(cam), det(cam, t, centers.get(f"c{cam}")))
+    return out + (ack(h, t) if answer else [])
+
+
+def of(out, cls):
+    return [m for _, m in out if isinstance(m, cls)]
+
+
+def statuses(out):
+    return [(m.state, m.cam, m.handovers) for m in of(out, Status)]
+
+
+def controller_says(h, state, t, detail=""):
+    """The camera in control's controller reports on the step it was given."""
+    sub = [m for m in of(h.outputs, Goal)][-1]
+    return h.send(K.status(R), Status(R, int(t * S), state, sub.goal_id, sub.cam,
+                                      detail=detail))
+
+
+def start(h, t=1.0, at=(50.0, 50.0)):
+    h.send(K.graph_update(), GraphUpdate(graph()))
+    see(h, t, c7=at)
+    out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(t * S)))
+    return out + ack(h, t)
+
+
+def test_goal_before_graph_waits_then_plans_from_the_camera_that_sees_the_robot():
+    h = make()
+    see(h, 1.0, c7=(50.0, 50.0))
+    out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1"))
+    assert [m.detail for m in of(out, Status)] == [
+        "goal: pixel (30.0, 40.0) in camera 4", "waiting for the camera graph"]
+    out = h.send(K.graph_update(), GraphUpdate(graph()))
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("7", "5", "4") and plan.goal_id == "g1" and plan.cost == 2
+    assert [(s.u, s.v, s.next_cam) for s in plan.steps] == [
+        (100.0, 50.0, "5"), (60.0, 10.0, "4"), (30.0, 40.0, None)]
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v) == ("7", 100.0, 50.0)
+    assert goal.goal_id.startswith("g1#")
+    assert [k for k, m in out if isinstance(m, Goal)] == [K.goal(R)]  # to the controllers
+    assert statuses(out) == [("driving", "7", 0)]
+
+
+def test_goals_on_the_controllers_key_are_not_traversals():
+    h = make()
+    h.send(K.graph_update(), GraphUpdate(graph()))
+    assert h.send(K.goal(R), Goal(R, "4", 1.0, 2.0)) == []
+
+
+def test_hand_over_only_within_the_radius_and_when_the_next_camera_sees():
+    h = make()
+    start(h)
+    assert of(see(h, 2.0, c7=(80.0, 50.0), c5=(3.0, 3.0)), Goal) == []  # 20 px away
+    assert of(see(h, 3.0, c7=(95.0, 50.0)), Goal) == []  # close, but 5 sees nothing
+    out = see(h, 3.5, c7=(93.0, 53.0), c5=(10.0, 60.0))  # 7.6 px and 5 sees it
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v) == ("5", 60.0, 10.0)
+    assert statuses(out) == [("handover", "5", 1)]
+    assert h.operator.times.edges[("7", "5")].mean_s == pytest.approx(2.5)
+    # The last camera drives to the target.
+    out = see(h, 4.5, c5=(58.0, 12.0), c4=(90.0, 90.0))
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v, goal.goal_id) == ("4", 30.0, 40.0, "g1#1.2")
+    assert statuses(out) == [("handover", "4", 2)]
+
+
+def test_a_stale_detection_of_the_next_camera_does_not_count_as_seeing():
+    h = make(fresh_s=0.5)
+    start(h)
+    h.send(K.detection("5"), det("5", 2.0, (10.0, 60.0)))
+    out = h.send(K.detection("7"), det("7", 2.9, (99.0, 50.0)))
+    assert of(out, Goal) == []  # 5's sighting is 0.9 s old
+
+
+def test_one_camera_commanded_at_a_time():
+    """Every step goal replaces the previous one; statuses name that camera, never two."""
+    h = make()
+    start(h)
+    see(h, 2.0, c7=(99.0, 50.0), c5=(10.0, 60.0))
+    see(h, 3.0, c5=(60.0, 11.0), c4=(90.0, 90.0))
+    goals = of(h.outputs, Goal)
+    assert [g.cam for g in goals] == ["7", "5", "4"]
+    assert len({g.goal_id for g in goals}) == 3
+    # A handover publishes the new camera's goal before announcing it, in one batch.
+    for _key, status in [(k, m) for k, m in h.outputs if isinstance(m, Status)]:
+        if status.state in ("driving", "handover"):
+            earlier = [g for g in goals if g.stamp_ns <= status.stamp_ns]
+            assert earlier[-1].cam == status.cam
+
+
+def test_replan_when_a_camera_on_the_route_becomes_unavailable():
+    h = make()
+    start(h)
+    see(h, 2.0, c7=(70.0, 50.0))
+    out = h.send(K.graph_update(), GraphUpdate(graph(revision=2, unavailable=("5",))))
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("7", "8", "4")
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v) == ("7", 20.0, 50.0)
+    assert [m.state for m in of(out, Status)] == ["planning", "driving"]
+    assert "camera 5 became unavailable" in of(out, Status)[0].detail
+    # An older graph revision arriving late is ignored.
+    assert h.send(K.graph_update(), GraphUpdate(graph(revision=1))) == []
+
+
+def test_a_camera_whose_detections_stop_is_unavailable():
+    h = make(camera_silent_s=2.0)
+    start(h)
+    for t in (2.0, 3.0, 3.5):  # 5 reports until 2.0, then falls silent
+        h.send(K.detection("7"), det("7", t, (60.0, 50.0)))
+        h.send(K.detection("8"), det("8", t))
+        h.send(K.detection("4"), det("4", t))
+        if t == 2.0:
+            h.send(K.detection("5"), det("5", t))
+    out = h.send(K.detection("7"), det("7", 4.1, (61.0, 50.0)))
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("7", "8", "4")
+
+
+def test_failed_handover_times_out_and_replans_around_the_edge():
+    h = make(handover_timeout_s=2.0)
+    start(h)
+    see(h, 2.0, c7=(98.0, 50.0))  # at the handover point; 5 does not see it
+    out = controller_says(h, "succeeded", 2.2)  # the controller stopped there
+    assert of(out, Goal) == []
+    assert of(see(h, 4.0, c7=(98.0, 50.0)), Plan) == []
+    out = see(h, 4.3, c7=(98.0, 50.0))
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("7", "8", "4")
+    assert "did not see the robot" in of(out, Status)[0].detail
+    # 8 never sees it either: no route is left.
+    see(h, 5.0, c7=(21.0, 50.0))
+    out = see(h, 7.2, c7=(21.0, 50.0))
+    [final] = [m for m in of(out, Status) if m.state == "failed"]
+    assert failure_reason(final) == "no path"
+    assert ("", "g1#stop") in [(g.cam, g.goal_id) for g in of(out, Goal)]  # stops them all
+    [zero] = of(out, CmdVel)
+    assert (zero.v, zero.w) == (0.0, 0.0)
+
+
+def test_lost_robot_is_relocated_in_another_camera():
+    h = make()
+    start(h)
+    see(h, 2.0, c7=(70.0, 50.0))
+    see(h, 2.5, c8=(40.0, 40.0))  # 7 no longer sees it, 8 does
+    out = controller_says(h, "failed", 2.6, "lost")
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("8", "4")
+    assert of(out, Goal)[-1].cam == "8"
+
+
+def test_lost_robot_fails_when_no_camera_sees_it():
+    h = make(locate_timeout_s=1.0)
+    start(h)
+    see(h, 2.0, c7=(70.0, 50.0))
+    see(h, 2.5)
+    out = controller_says(h, "failed", 2.6, "lost")
+    assert [m.state for m in of(out, Status)] == ["planning"]  # locating, robot stopped
+    assert [g.cam for g in of(out, Goal)] == [""]
+    assert see(h, 3.4) == []
+    out = see(h, 3.7)
+    [final] = of(out, Status)
+    assert final.state == "failed" and failure_reason(final) == "lost"
+    assert h.operator.relay.outcomes[-1].reason == "lost"
+    assert see(h, 4.0, c7=(1.0, 1.0)) == []  # over: nothing more happens
+
+
+def test_no_camera_sees_the_robot_at_the_goal():
+    h = make(locate_timeout_s=1.0)
+    h.send(K.graph_update(), GraphUpdate(graph()))
+    see(h, 1.0)
+    h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g2"))
+    out = see(h, 2.1)
+    assert [failure_reason(m) for m in of(out, Status)] == ["lost"]
+
+
+def test_lost_by_silence_of_every_camera_over_message_time():
+    h = make(lost_timeout_s=1.0, locate_timeout_s=0.5)
+    start(h)
+    see(h, 1.5)
+    out = see(h, 2.1)  # nobody has seen it for 1.1 s: re-plan, and nobody sees it
+    assert "re-planning (lost)" in of(out, Status)[0].detail
+    out = see(h, 2.7)
+    assert [failure_reason(m) for m in of(out, Status)] == ["lost"]
+
+
+def drive_to_last_step(h):
+    start(h)
+    see(h, 2.0, c7=(99.0, 50.0), c5=(10.0, 60.0))
+    see(h, 3.0, c5=(60.0, 11.0), c4=(90.0, 90.0))
+    assert of(h.outputs, Goal)[-1].cam == "4"
+
+
+def test_success_within_5_px_after_settling(tmp_path):
+    h = make(tmp_path, settle_s=0.5)
+    drive_to_last_step(h)
+    see(h, 9.0, c4=(31.0, 41.0))
+    assert controller_says(h, "succeeded", 9.0) == []
+    assert see(h, 9.2, c4=(31.0, 41.0)) == []  # settling
+    out = see(h, 9.6, c4=(33.0, 43.0))  # 4.2 px
+    [final] = of(out, Status)
+    assert (final.state, final.goal_id, final.cam, final.handovers) == \
+        ("succeeded", "g1", "4", 2)
+    assert final.detail.startswith("stopped 4.2 px from the target")
+    assert of(out, Goal) == []  # the controller has stopped already
+    outcome = h.operator.relay.outcomes[-1]
+    assert outcome.end_ns == 9 * S and outcome.move_ns == 1 * S
+    assert outcome.cameras == ("7", "5", "4") and outcome.error_px == pytest.approx(4.24, 0.01)
+    saved = (tmp_path / "times.json").read_text()
+    assert '"cam": "4"' in saved and '"src": "7"' in saved
+
+
+def test_off_target_after_stopping_drives_again():
+    h = make(settle_s=0.5)
+    drive_to_last_step(h)
+    controller_says(h, "succeeded", 9.0)
+    out = see(h, 9.6, c4=(37.0, 40.0))  # 7 px: not a success
+    [again] = of(out, Goal)
+    assert (again.cam, again.u, again.v) == ("4", 30.0, 40.0)
+    assert [m.state for m in of(out, Status)] == ["driving"]
+    controller_says(h, "succeeded", 11.0)
+    out = see(h, 11.6, c4=(30.0, 41.0))
+    assert [m.state for m in of(out, Status)] == ["succeeded"]
+
+
+def test_timeout_fails_and_stops():
+    h = make(timeout_s=5.0)
+    start(h)
+    see(h, 5.0, c7=(60.0, 50.0))
+    out = see(h, 6.5, c7=(61.0, 50.0))
+    final = of(out, Status)[-1]
+    assert final.state == "failed" and failure_reason(final) == "timeout"
+    assert [g.cam for g in of(out, Goal)] == [""]
+
+
+def test_unreachable_target_camera_is_no_path():
+    h = make()
+    h.send(K.graph_update(), GraphUpdate(graph()))
+    see(h, 1.0, c4=(50.0, 50.0))
+    out = h.send(K.traverse(R), Goal(R, "9", 1.0, 1.0, goal_id="g3"))
+    final = of(out, Status)[-1]
+    assert failure_reason(final) == "no path" and "camera 9 is not in the graph" in final.detail
+    h.send(K.graph_update(), GraphUpdate(graph(revision=2, unavailable=("5", "8"))))
+    out = h.send(K.traverse(R), Goal(R, "7", 1.0, 1.0, goal_id="g4"))
+    assert failure_reason(of(out, Status)[-1]) == "no path"
+
+
+def test_collision_reported_by_the_robot_fails_the_traversal():
+    h = make()
+    start(h)
+    out = h.send(K.status(R), Status(R, 2 * S, "failed", detail="collision: bumper"))
+    final = of(out, Status)[-1]
+    assert failure_reason(final) == "collision"
+    assert [g.cam for g in of(out, Goal)] == [""]
+
+
+def test_statuses_of_superseded_steps_and_its_own_are_ignored():
+    h = make()
+    start(h)
+    assert h.send(K.status(R), Status(R, 2 * S, "failed", "g1#0.0", "7", detail="lost")) == []
+    assert h.send(K.status(R), Status(R, 2 * S, "succeeded", "g1", "7")) == []
+
+
+def test_a_new_goal_aborts_the_current_traversal():
+    h = make()
+    start(h)
+    out = h.send(K.traverse(R), Goal(R, "7", 10.0, 10.0, goal_id="g9"))
+    states = [(m.state, m.goal_id) for m in of(out, Status)]
+    assert states[0] == ("aborted", "g1")
+    assert ("driving", "g9") in states
+    assert of(out, Goal)[-1].cam == "7"
+
+
+def test_wall_clock_backstop_when_detections_stop():
+    clock = Clock()
+    h = make(clock=clock, wall_timeout_s=4.0)
+    start(h)
+    clock.now += 3.0
+    assert of(h.tick("check"), Status) == []
+    clock.now += 1.5
+    out = h.tick("check")
+    assert failure_reason(of(out, Status)[-1]) == "lost"
+
+
+def test_bad_input_is_counted_not_fatal():
+    h = make()
+    assert h.send(K.traverse(R), b"\x00garbage") == []
+    assert h.ctx.stats.get(K.traverse(R)).decode_errors == 1
+    assert statuses(start(h)) == [("planning", "", 0), ("driving", "7", 0)]
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(config.ConfigError, match="cost must be one of"):
+        config.load(PlannerOperatorSettings, cost="fast")
+    with pytest.raises(config.ConfigError, match="handover_radius_px"):
+        config.load(PlannerOperatorSettings, handover_radius_px=-1.0)
+
+
+def test_a_step_no_controller_answers_is_refused_and_replanned():
+    h = make(ack_timeout_s=2.0)
+    start(h)
+    see(h, 2.0, answer=False, c7=(99.0, 50.0), c5=(10.0, 60.0))  # handover to 5 ...
+    assert of(h.outputs, Goal)[-1].cam == "5"
+    assert of(see(h, 3.0, answer=False, c7=(99.0, 50.0), c5=(10.0, 60.0)), Plan) == []
+    out = see(h, 4.1, answer=False, c7=(99.0, 50.0), c5=(10.0, 60.0))  # ... but nobody drives
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("7", "8", "4")
+    assert "no controller answered the step in camera 5" in of(out, Status)[0].detail
