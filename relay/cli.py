@@ -5,7 +5,7 @@
     relay launch FILE [--only LABEL]      a dataflow of processes, supervised
     relay status                          processes alive on the network, with counters
     relay graph [--edge A B]              the learned handover graph, as JSON
-    relay demo                            the smoke dataflow end to end
+    relay demo [--smoke]                  the simulated building end to end (or the smoke dataflow)
     relay install STEP ...                learn per-camera detectors (``relay install -h``)
     relay traverse ROBOT CAM U V [--wait] send a traversal goal to the planner, follow it
     relay experiment [--scenario S]       the paper's experiment on the learned system
@@ -17,6 +17,7 @@ one line on stderr and a non-zero exit.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -162,7 +163,22 @@ def cmd_launch(args: argparse.Namespace) -> int:
                               connect=tuple(args.connect), log_level=args.log_level)
 
 
+#: The main job's experiment: the default building, one destination cycle, an install
+#: short enough for a fresh machine (see README, "The paper's experiment").
+DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "150",
+                   "--collect", "walk_frames=1200", "--train", "max_seconds=20")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
+    if not args.smoke:
+        from relay.experiment_run import main as experiment_main
+
+        print("relay demo: the simulated building: install every camera (cached in "
+              f"{args.dir}), learn the handover graph, one destination cycle", flush=True)
+        extra = ["--record", args.record] if args.record else []
+        return experiment_main([*DEMO_EXPERIMENT, "--dir", args.dir, *extra,
+                                "--csv", str(Path(args.dir) / "demo.csv"),
+                                "--json", str(Path(args.dir) / "demo.json")])
     from relay import launch
     from relay.bus import free_loopback_endpoint
 
@@ -172,9 +188,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     flow_file = DATAFLOWS / "smoke.json5"
     text = flow_file.read_text().replace("tcp/127.0.0.1:7447", listen)
     flow = launch.parse_dataflow(text, str(flow_file))
+    record = Path(args.record).resolve() if args.record else None
+    if record is not None:
+        from relay import viz
+
+        viz_process = launch.ProcessSpec(**viz.demo_process(record))
+        flow = dataclasses.replace(flow, processes=(*flow.processes, viz_process))
     code = launch.run_until_signalled(
         launch.Launcher(flow, prefix=args.prefix, log_level=args.log_level))
     print("relay demo: " + ("finished" if code == 0 else f"failed (exit {code})"))
+    if record is not None and record.is_file():
+        print("relay demo: " + viz.open_instructions(record))
     return code
 
 
@@ -217,8 +241,17 @@ def build_parser() -> argparse.ArgumentParser:
                                     "traverse -h)", add_help=False)
     sub.add_parser("experiment", help="install, learn the graph, run the paper's experiment "
                                       "(see relay experiment -h)", add_help=False)
-    demo = sub.add_parser("demo", help="run the demo dataflow end to end")
-    demo.add_argument("--listen", help="router endpoint (default: a free loopback port)")
+    demo = sub.add_parser("demo", help="the simulated building end to end: install, learn "
+                                       "the graph, one destination cycle, a Rerun recording")
+    demo.add_argument("--smoke", action="store_true",
+                      help="instead: the smoke dataflow (synthetic camera -> blob detector -> "
+                           "sink), in seconds")
+    demo.add_argument("--dir", default="experiment/default",
+                      help="install and graph cache of the full demo (default: %(default)s)")
+    demo.add_argument("--listen", help="smoke: router endpoint (default: a free loopback port)")
+    demo.add_argument("--record", default="relay-demo.rrd", metavar="FILE.rrd",
+                      help="Rerun recording of the whole dataflow ('' for none; "
+                           "default: relay-demo.rrd)")
     demo.add_argument("--prefix", default=os.environ.get("RELAY_PREFIX", "relay"))
     demo.add_argument("--log-level", default="warning",
                       choices=("debug", "info", "warning", "error"))

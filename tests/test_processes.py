@@ -33,9 +33,11 @@ def test_liveliness_follows_a_process(router, make_bus, children, sig, code):
         assert "stopped (exit 0)" in children.output(proc)
 
 
-def test_smoke_dataflow_end_to_end_with_status(children):
+def test_smoke_dataflow_end_to_end_with_status(children, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    demo = children.relay("demo", "--listen", endpoint, "--log-level", "info")
+    record = tmp_path / "demo.rrd"
+    demo = children.relay("demo", "--smoke", "--listen", endpoint, "--log-level", "info",
+                          "--record", str(record))
     # The launcher echoes the router's ready line.
     assert children.wait_for(demo, "listening on", timeout=30), children.output(demo, 1)
     from relay.bus import ZenohBus, ZenohOptions
@@ -64,3 +66,5 @@ def test_smoke_dataflow_end_to_end_with_status(children):
                               if '"detections"' in ln))
     assert summary["ok"] and summary["detections"] >= 75 and summary["seen"] >= 75
     assert "relay demo: finished" in rest
+    # The demo records the dataflow in Rerun and says how to open the recording.
+    assert record.stat().st_size > 0 and f"rerun {record}" in rest

@@ -1,0 +1,800 @@
+"""``relay experiment``: the paper's experiment end to end on the learned system, over the bus.
+
+    relay experiment [--scenario default] [--dir DIR] [--cycles N] [--seed S]
+                     [--cycle 7 5 3 ...] [--csv F] [--json F]
+
+Preparation, each step cached under ``DIR`` (default ``experiment/<scenario>``) and skipped
+when still valid:
+
+1. detectors: ``relay install`` of every camera, in-process against the simulator
+   (``DIR/models/<cam>.pt``; the installer's manifests decide what is reused);
+2. drivable masks: :func:`relay.drivable.segment_drivable` from each camera's prompt pixel
+   on frames the simulator renders with the robot out of that camera's view
+   (``DIR/masks/<cam>.png`` + sidecar);
+3. the handover graph: router + simulator (fast clock) + detector + co-detection + graph
+   service over the bus; per camera the robot is set down where it and another camera
+   see it (as an installer would start near a doorway) and random-walks in the camera's
+   drivable region under that camera's learned detector (:func:`relay.install.network_walk`), until
+   every camera has handover edges and the cycle's cameras reach each other, or
+   ``--graph-wall-s`` passes (``DIR/graph/graph.json``).
+
+Then the protocol (:func:`relay.experiment.run_protocol`) with the planner and the
+controllers on the bus: the learned detectors, masks and graph only. The scorer
+(:class:`BusRunner`) alone reads ground truth: it picks each destination (a free floor point
+well inside the camera's view, its projected pixel), sets the robot down before the first
+traversal (``sim/robot/<rid>/place``), counts ``sim/collision`` and measures the final
+error on ``sim/truth``. Every process is stopped at the end and on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from relay.atomic import write_atomic
+from relay.experiment import (
+    DESTINATION_CYCLE,
+    Destination,
+    ExperimentError,
+    ExperimentResult,
+    Leg,
+    TraversalRecord,
+    run_protocol,
+)
+
+END_STATES = ("succeeded", "failed", "aborted")
+ROBOT = "tb2"
+GRAPH_STATE_VERSION = 1
+MASK_FRAMES = 5  # frames whose median is segmented, as `relay run drivable-setup` does
+TARGET_CLEARANCE_M = 0.45  # destinations this far from obstacles (eval_relay's choice)
+TARGET_MARGIN_PX = 40.0  # and the whole robot this far inside the image
+SETTLE_S = 1.0  # sim time watched after the outcome (the last stop acts) before scoring
+
+
+class RunError(RuntimeError):
+    """Something the experiment cannot do; the message is one user-facing line."""
+
+
+@dataclass
+class Settings:
+    scenario: str = "default"
+    dir: Path = Path("experiment/default")
+    cycles: int = 1
+    seed: int = 0
+    cycle: tuple[str, ...] = ()  # default: the paper's for `default`, else every camera
+    collect: list[str] = field(default_factory=list)  # relay install --collect KEY=VALUE
+    train: list[str] = field(default_factory=list)  # relay install --train KEY=VALUE
+    walk_frames: int = 300  # frames per graph-learning walk of one camera
+    graph_wall_s: float = 900.0  # give up learning the graph after this (wall s)
+    traversal_wall_s: float = 900.0  # one traversal longer than this (wall s) fails
+    step_timeout_s: float = 5.0  # the simulator's lockstep wait (a loaded machine)
+    csv: Path | None = None
+    json: Path | None = None
+    record: Path | None = None  # Rerun recording of the protocol (relay run viz --save)
+
+
+def default_cycle(scenario: str, cameras: Sequence[str]) -> tuple[str, ...]:
+    """The paper's cycle where its cameras exist, else every camera once in order."""
+    if set(DESTINATION_CYCLE) <= set(cameras):
+        return DESTINATION_CYCLE
+    return tuple(cameras)
+
+
+# -- processes ------------------------------------------------------------------------------------
+
+class Stack:
+    """Child ``relay`` processes on one router, their output in ``log_dir/<name>.log``.
+
+    :meth:`close` stops them in reverse order of start: SIGINT (a clean stop), then SIGKILL
+    for any that has not exited after ``grace_s``.
+    """
+
+    def __init__(self, log_dir: Path, grace_s: float = 10.0) -> None:
+        self.log_dir = log_dir
+        self.grace_s = grace_s
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+        log_dir.mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        out = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - the child owns it
+        try:
+            # A process group of its own: a Ctrl-C at the terminal reaches only us, and we
+            # stop the children in order.
+            proc = subprocess.Popen([sys.executable, "-m", "relay", *args], stdout=out,
+                                    stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        finally:
+            out.close()
+        self.procs.append((name, proc))
+        # For whoever checks afterwards that nothing was left running (the e2e test).
+        write_atomic(self.log_dir / "pids.json", json.dumps(
+            {n: p.pid for n, p in self.procs}).encode())
+        return proc
+
+    def check(self) -> None:
+        """RunError naming a child that has exited."""
+        for name, proc in self.procs:
+            if proc.poll() is not None:
+                raise RunError(f"process {name} exited with code {proc.returncode}; see "
+                               f"{self.log_dir / (name + '.log')}")
+
+    def stop(self, name: str) -> None:
+        for i, (n, proc) in enumerate(self.procs):
+            if n == name:
+                self._stop([proc])
+                del self.procs[i]
+                return
+
+    def _stop(self, procs: list[subprocess.Popen]) -> None:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + self.grace_s
+        for proc in procs:
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+
+    def close(self) -> None:
+        self._stop([p for _n, p in reversed(self.procs)])
+        self.procs.clear()
+
+
+# -- preparation ----------------------------------------------------------------------------------
+
+def install_detectors(s: Settings, cameras: Sequence[str], say: Callable[[str], None]) -> None:
+    from relay.detector.collect import CollectSettings
+    from relay.detector.train import TrainSettings
+    from relay.install import (
+        Installer,
+        InstallError,
+        ProgressBar,
+        apply_overrides,
+        check_settings,
+    )
+
+    collect = apply_overrides(CollectSettings(), s.collect, "--collect")
+    train = apply_overrides(TrainSettings(), s.train, "--train")
+    check_settings(collect, train)
+    inst = Installer(s.dir, collect, train, ProgressBar(), say, scenario=s.scenario)
+    for cam in cameras:
+        try:
+            inst.camera(cam)
+        except InstallError as exc:
+            raise RunError(f"install of camera {cam}: {exc}") from None
+
+
+def hide_robot(world: Any, cam: str) -> None:
+    """Move the simulated robot to reachable floor where ``cam`` sees none of it."""
+    fm = world.floor_map
+    h, w = fm.room.shape
+    for iy in range(0, h, max(1, round(0.5 / fm.res))):
+        for ix in range(0, w, max(1, round(0.5 / fm.res))):
+            x, y = fm.x0 + (ix + 0.5) * fm.res, fm.y0 + (iy + 0.5) * fm.res
+            if not world.is_reachable(x, y):
+                continue
+            try:
+                world.place_robot(x, y, 0.0)
+            except ValueError:
+                continue
+            if not world.truth(cam).visible:
+                return
+    raise RunError(f"camera {cam} sees every reachable floor point; cannot segment its "
+                   "floor without the robot in view")
+
+
+def make_masks(s: Settings, world: Any, cameras: Sequence[str],
+               say: Callable[[str], None]) -> None:
+    """``DIR/masks/<cam>.png`` from the scenario's prompt pixel (kept when still valid)."""
+    from relay.drivable import DrivableError, load_mask, save_mask, segment_drivable
+
+    for cam in cameras:
+        path = s.dir / "masks" / f"{cam}.png"
+        spec = world.scenario.camera(cam)
+        prompt = [float(spec.prompt[0]), float(spec.prompt[1])]
+        with contextlib.suppress(DrivableError):
+            _mask, meta = load_mask(path)
+            if (meta.get("cam"), meta.get("prompt"), meta.get("scenario")) == (
+                    cam, prompt, s.scenario):
+                continue
+        hide_robot(world, cam)
+        frames = [world.render(cam) for _ in range(MASK_FRAMES)]
+        try:
+            mask = segment_drivable(frames, prompt)
+        except DrivableError as exc:
+            raise RunError(f"drivable mask of camera {cam}: {exc}") from None
+        save_mask(path, mask, {"cam": cam, "prompt": prompt, "backend": "region-grow",
+                               "scenario": s.scenario})
+        say(f"camera {cam}: drivable mask {path} ({100 * np.count_nonzero(mask) / mask.size:.0f}"
+            " % of the image)")
+
+
+def model_versions(s: Settings, cameras: Sequence[str]) -> dict[str, Any]:
+    from relay.install import checkpoint_output, file_digest
+
+    out = {}
+    for cam in cameras:
+        path = s.dir / "models" / f"{cam}.pt"
+        out[cam] = {**checkpoint_output(path, cam), "digest": file_digest(path)}
+    return out
+
+
+def mask_digests(s: Settings, cameras: Sequence[str]) -> dict[str, str]:
+    from relay.install import file_digest
+
+    return {cam: file_digest(s.dir / "masks" / f"{cam}.png") for cam in cameras}
+
+
+def graph_complete(graph: Any, cycle: Sequence[str]) -> list[str]:
+    """What the graph still lacks: cameras without edges, cycle cameras that do not reach
+    each other ([] when complete)."""
+    out_edges: dict[str, set[str]] = {n: set() for n in graph.nodes}
+    for e in graph.edges:
+        out_edges.setdefault(e.src, set()).add(e.dst)
+    missing = [f"camera {n} has no edges" for n in graph.nodes if not out_edges.get(n)]
+    for src in dict.fromkeys(cycle):
+        seen, todo = {src}, [src]
+        while todo:
+            for nxt in out_edges.get(todo.pop(), ()):
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        missing += [f"no route {src}->{dst}" for dst in dict.fromkeys(cycle)
+                    if dst not in seen]
+    return missing
+
+
+# -- the bus side ---------------------------------------------------------------------------------
+
+class Watch:
+    """What the scorer follows on the bus: statuses, commands, truth, collisions."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.statuses: list[Any] = []
+        self.moves: list[tuple[float, Any]] = []  # (wall arrival, moving CmdVel)
+        self.truth: Any = None
+        self.collisions = 0
+
+    def on_status(self, status: Any) -> None:
+        with self.cond:
+            self.statuses.append(status)
+            self.cond.notify_all()
+
+    def on_cmd(self, cmd: Any, wall: float) -> None:
+        if (cmd.v, cmd.w) != (0.0, 0.0):
+            with self.cond:
+                self.moves.append((wall, cmd))
+                self.cond.notify_all()
+
+    def on_truth(self, truth: Any) -> None:
+        with self.cond:
+            self.truth = truth
+            self.cond.notify_all()
+
+    def on_collision(self) -> None:
+        with self.cond:
+            self.collisions += 1
+            self.cond.notify_all()
+
+    def wait(self, predicate: Callable[[], Any], timeout_s: float) -> Any:
+        with self.cond:
+            return self.cond.wait_for(predicate, timeout_s)
+
+    def outcome(self, goal_id: str) -> Any:
+        for st in self.statuses:
+            if st.goal_id == goal_id and st.state in END_STATES:
+                return st
+        return None
+
+
+def attach(bus: Any, keys: Any, watch: Watch, robot: str,
+           clock: Callable[[], float] = time.perf_counter) -> list[Any]:
+    """Subscriptions feeding ``watch`` (undeclare the returned handles)."""
+    from relay.messages import CmdVel, DecodeError, SimCollision, SimTruth, Status, decode
+
+    def decoder(cls, handler):
+        def on_sample(_key: str, payload: bytes) -> None:
+            try:
+                handler(decode(payload, cls))
+            except DecodeError:
+                return  # the planner and the sim validate their own; a scorer skips noise
+        return on_sample
+
+    return [bus.subscribe(keys.status(robot), decoder(Status, watch.on_status)),
+            bus.subscribe(keys.cmd_vel(robot), decoder(
+                CmdVel, lambda c: watch.on_cmd(c, clock()))),
+            bus.subscribe(keys.sim("truth"), decoder(SimTruth, watch.on_truth)),
+            bus.subscribe(keys.sim("collision"), decoder(SimCollision,
+                                                         lambda _c: watch.on_collision()))]
+
+
+def place(bus: Any, keys: Any, watch: Watch, robot: str, x: float, y: float, theta: float,
+          timeout_s: float = 30.0) -> None:
+    """Set the simulated robot down and wait until the simulator's truth shows it there."""
+    from relay.messages import SimPlace, encode
+
+    bus.publish(keys.sim("robot", robot, "place"), encode(SimPlace(robot, x, y, theta)),
+                latest_only=False)
+
+    def there() -> bool:
+        t = watch.truth
+        return t is not None and math.dist(t.pose[:2], (x, y)) < 0.02
+
+    if not watch.wait(there, timeout_s):
+        raise RunError(f"the simulator did not place the robot at ({x:.2f}, {y:.2f}) m "
+                       f"within {timeout_s:g} s")
+
+
+def floor_points(world: Any, cam: str) -> list[tuple[float, float]]:
+    """Reachable floor points well inside ``cam``'s view and clear of obstacles."""
+    pts = world.viewable_positions(cam, step=0.1, margin_px=TARGET_MARGIN_PX)
+    if len(pts) == 0:
+        return []
+    clear = world.floor_map.clearance_at(pts[:, 0], pts[:, 1]) >= TARGET_CLEARANCE_M
+    return [(float(x), float(y)) for x, y in pts[clear]]
+
+
+def shared_points(world: Any, cam: str, others: Sequence[str]) -> list[tuple[float, float]]:
+    """:func:`floor_points` of ``cam`` that one of ``others`` sees whole too: where the
+    installer sets the robot down to start a walk (near a handover, as a person would)."""
+    shared: set[tuple[float, float]] = set()
+    for other in others:
+        pts = world.viewable_positions(other, step=0.1, margin_px=TARGET_MARGIN_PX)
+        shared |= {(round(float(x), 2), round(float(y), 2)) for x, y in pts}
+    return [p for p in floor_points(world, cam) if (round(p[0], 2), round(p[1], 2)) in shared]
+
+
+class BusRunner:
+    """A :class:`relay.experiment.TraversalRunner` over the bus (planner + controllers +
+    learned detectors), scored on the simulator's truth."""
+
+    def __init__(self, bus: Any, keys: Any, world: Any, masks: dict[str, np.ndarray],
+                 watch: Watch, robot: str = ROBOT, traversal_wall_s: float = 900.0,
+                 log: Callable[[str], None] = print,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        from relay.human_baseline import HumanBaseline
+
+        self.bus, self.keys, self.world, self.masks = bus, keys, world, masks
+        self.watch, self.robot, self.log, self.clock = watch, robot, log, clock
+        self.traversal_wall_s = traversal_wall_s
+        self.human = HumanBaseline(world.scenario)
+        self.destinations: list[Destination] = []
+        self.human_row: list[float] | None = None
+
+    def choose_destinations(self, cycle: Sequence[str],
+                            rng: random.Random) -> list[Destination]:
+        out = []
+        for i, cam in enumerate(cycle):
+            options = floor_points(self.world, cam)
+            for _attempt in range(100):
+                if not options:
+                    break
+                x, y = rng.choice(options)
+                try:
+                    self.world.place_robot(x, y, rng.uniform(-math.pi, math.pi))
+                except ValueError:
+                    continue
+                t = self.world.truth(cam)
+                if not (t.visible and t.visible_fraction >= 0.999):
+                    continue
+                u, v = map(float, t.center)
+                mask = self.masks[cam]
+                if mask[min(round(v), mask.shape[0] - 1), min(round(u), mask.shape[1] - 1)]:
+                    out.append(Destination(i, cam, u, v, (x, y)))
+                    break
+            else:
+                raise RunError(f"camera {cam}: no free floor point in its view is inside its "
+                               "learned drivable region")
+            if len(out) != i + 1:
+                raise RunError(f"camera {cam} sees no free floor point")
+        self.destinations = out
+        return out
+
+    def place_at(self, destination: Destination) -> None:
+        assert destination.world is not None
+        place(self.bus, self.keys, self.watch, self.robot, *destination.world, 0.0)
+
+    def traverse(self, leg: Leg) -> TraversalRecord:
+        from relay.messages import Goal, encode
+
+        w, dst = self.watch, leg.dst
+        goal_id = f"exp-r{leg.run}-{leg.index}-{time.time_ns() % 10**9}"
+        with w.cond:
+            collisions0, moves0 = w.collisions, len(w.moves)
+            stamp = w.truth.stamp_ns if w.truth is not None else 0
+        sent = self.clock()
+        self.bus.publish(self.keys.traverse(self.robot),
+                         encode(Goal(self.robot, dst.cam, dst.u, dst.v, goal_id, stamp)),
+                         latest_only=False)
+        if not w.wait(lambda: w.outcome(goal_id), self.traversal_wall_s):
+            self._abort(goal_id)
+            raise RunError(f"traversal {leg.label} of run {leg.run}: no outcome from the "
+                           f"planner within {self.traversal_wall_s:g} s")
+        with w.cond:
+            final = w.outcome(goal_id)
+            moves = [m for m in w.moves[moves0:] if m[1].stamp_ns >= stamp]
+        end_ns = final.stamp_ns
+        # The last stop acts after the command latency: score where the robot came to rest.
+        w.wait(lambda: w.truth is not None and w.truth.stamp_ns >= end_ns + SETTLE_S * 1e9,
+               60.0)
+        with w.cond:
+            truth = w.truth
+            collisions = w.collisions - collisions0
+        cam_truth = next((c for c in truth.cams if c.cam == dst.cam), None) if truth else None
+        error = (math.dist(cam_truth.center, (dst.u, dst.v))
+                 if cam_truth is not None and cam_truth.visible and cam_truth.center
+                 else None)
+        first_ns = moves[0][1].stamp_ns if moves else end_ns
+        premove_s = (moves[0][0] - sent) if moves else 0.0
+        reason = final.detail.split(":", 1)[0].strip() if final.state == "failed" else ""
+        record = TraversalRecord(leg.run, leg.index, leg.src.cam, dst.cam, final.state,
+                                 max(0.0, (end_ns - first_ns) / 1e9), reason, error,
+                                 collisions, max(0.0, premove_s), final.handovers)
+        self.log(f"run {leg.run} {leg.label}: {final.state} {reason} "
+                 f"{record.traversal_s:.1f} s, error "
+                 f"{'-' if error is None else f'{error:.1f}'} px, {collisions} collision(s), "
+                 f"{final.handovers} handover(s), pre-move {1e3 * record.premove_s:.0f} ms"
+                 + (f" ({final.detail})" if final.state != "succeeded" else ""))
+        return record
+
+    def _abort(self, goal_id: str) -> None:
+        from relay.messages import Goal, encode
+
+        # A goal for no camera stops every controller (the planner's rule).
+        with contextlib.suppress(Exception):
+            self.bus.publish(self.keys.traverse(self.robot),
+                             encode(Goal(self.robot, "", 0.0, 0.0, goal_id + "-stop")),
+                             latest_only=False)
+
+    def human_time_s(self, src: Destination, dst: Destination) -> float:
+        if self.human_row is None:
+            self.human_row = self.human.cycle_times(self.destinations)
+        return self.human_row[src.index]
+
+
+# -- orchestration --------------------------------------------------------------------------------
+
+class Experiment:
+    def __init__(self, s: Settings, say: Callable[[str], None] | None = None) -> None:
+        from edge.sim.scenario import load_scenario
+        from edge.sim.world import World
+        from edge.sim_node import resolve_scenario
+
+        if s.cycles < 1:
+            raise RunError(f"--cycles must be >= 1, got {s.cycles}")
+        for name in ("walk_frames",):
+            if getattr(s, name) < 1:
+                raise RunError(f"{name} must be >= 1")
+        for name in ("graph_wall_s", "traversal_wall_s", "step_timeout_s"):
+            if not (math.isfinite(getattr(s, name)) and getattr(s, name) > 0):
+                raise RunError(f"{name} must be > 0 s")
+        self.s = s
+        self.say = say or (lambda text: print(text, flush=True))
+        self.scenario_path = resolve_scenario(s.scenario)
+        self.world = World.from_scenario(load_scenario(self.scenario_path), s.seed)
+        self.cameras = list(self.world.camera_ids)
+        self.cycle = tuple(s.cycle) or default_cycle(s.scenario, self.cameras)
+        unknown = sorted(set(self.cycle) - set(self.cameras))
+        if unknown:
+            raise RunError(f"cycle cameras {unknown} are not in scenario {s.scenario!r} "
+                           f"(cameras: {', '.join(self.cameras)})")
+        if len(self.cycle) < 2:
+            raise RunError("a cycle needs at least two destinations")
+        self.timings: dict[str, float] = {}
+        self.graph_path = s.dir / "graph" / "graph.json"
+        self.graph_state = s.dir / "graph" / "learned.json"
+
+    # -- steps --------------------------------------------------------------------------------
+    def run(self) -> ExperimentResult:
+        from relay.bus import ZenohBus, ZenohOptions, free_loopback_endpoint
+        from relay.drivable import load_mask
+        from relay.keys import Keys
+
+        s = self.s
+        s.dir.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        install_detectors(s, self.cameras, self.say)
+        self.timings["install_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        make_masks(s, self.world, self.cameras, self.say)
+        self.timings["masks_s"] = time.perf_counter() - t1
+        masks = {c: load_mask(s.dir / "masks" / f"{c}.png")[0] for c in self.cameras}
+        inputs = {"version": GRAPH_STATE_VERSION, "scenario": s.scenario,
+                  "models": model_versions(s, self.cameras),
+                  "masks": mask_digests(s, self.cameras), "cycle": list(self.cycle)}
+        learn = not self._graph_valid(inputs)
+        if not learn:
+            self.say(f"graph: {self.graph_path}: complete, reused")
+
+        endpoint = free_loopback_endpoint()
+        keys = Keys()
+        stack = Stack(s.dir / "logs")
+        bus = None
+        handles: list[Any] = []
+        try:
+            t2 = time.perf_counter()
+            stack.start("router", "router", "--listen", endpoint)
+            net = ["--connect", endpoint, "--log-level", "warning"]
+            bus = self._open_bus(ZenohBus, ZenohOptions, endpoint)
+            watch = Watch()
+            handles = attach(bus, keys, watch, ROBOT)
+            stack.start("detector", "run", "detector", *net, "--model-dir",
+                        str(s.dir / "models"), "--threads", "1")
+            self._wait_subscribed(bus, stack, keys.frame(self.cameras[0]), "detector", 120.0)
+            graph_dir = s.dir / "graph"
+            graph_dir.mkdir(parents=True, exist_ok=True)
+            log_file = graph_dir / "codetect.log"
+            if learn:
+                for stale in (self.graph_path, log_file):
+                    stale.unlink(missing_ok=True)  # a new install or masks: a new graph
+                shutil.rmtree(graph_dir / "walks", ignore_errors=True)
+                stack.start("codetect", "run", "codetect", *net, "--log", str(log_file))
+                self._wait_subscribed(bus, stack, keys.detection(self.cameras[0]),
+                                      "codetect", 60.0)
+            stack.start("graph", "run", "graph", *net, "--graph-file", str(self.graph_path),
+                        "--log", str(log_file), "--mask-dir", str(s.dir / "masks"),
+                        "--cameras", *self.cameras)
+            stack.start("sim", "run", "sim", str(self.scenario_path), *net, "--clock", "fast",
+                        "--seed", str(s.seed), "--robot", ROBOT,
+                        "--step-timeout-s", str(s.step_timeout_s))
+            if not watch.wait(lambda: watch.truth is not None, 120.0):
+                stack.check()
+                raise RunError("the simulator published no truth within 120 s")
+            self.timings["start_s"] = time.perf_counter() - t2
+            if learn:
+                t3 = time.perf_counter()
+                self._learn_graph(bus, keys, watch, stack, masks)
+                write_atomic(self.graph_state, json.dumps(inputs, indent=1).encode())
+                self.timings["graph_s"] = time.perf_counter() - t3
+            if s.record is not None:
+                s.record.parent.mkdir(parents=True, exist_ok=True)
+                stack.start("viz", "run", "viz", *net, "--save", str(s.record),
+                            "--mask-dir", str(s.dir / "masks"), "--image-hz", "5")
+                self._wait_subscribed(bus, stack, keys.plan(ROBOT), "viz", 60.0)
+            stack.start("controller", "run", "controller", *net, "--robot", ROBOT,
+                        "--cam", *self.cameras, "--mask-dir", str(s.dir / "masks"),
+                        "--linear-speed", str(self.world.scenario.robot.max_linear),
+                        "--no-follow-plans")
+            stack.start("planner", "run", "planner", *net, "--robot", ROBOT)
+            self._wait_subscribed(bus, stack, keys.traverse(ROBOT), "planner", 60.0)
+            self._wait_subscribed(bus, stack, keys.goal(ROBOT), "controller", 60.0)
+            t4 = time.perf_counter()
+            runner = BusRunner(bus, keys, self.world, masks, watch, ROBOT,
+                               s.traversal_wall_s, self.say)
+            result = run_protocol(runner, cycle=self.cycle, runs=s.cycles, seed=s.seed)
+            self.timings["protocol_s"] = time.perf_counter() - t4
+            stack.check()
+        finally:
+            for h in handles:
+                with contextlib.suppress(Exception):
+                    h.undeclare()
+            if bus is not None:
+                with contextlib.suppress(Exception):
+                    bus.close()
+            stack.close()
+        return result
+
+    def _open_bus(self, bus_cls: Any, options_cls: Any, endpoint: str) -> Any:
+        deadline = time.monotonic() + 30.0
+        while True:  # the router child takes a moment to listen
+            try:
+                return bus_cls.open(options_cls(mode="client", connect=(endpoint,),
+                                                multicast_scouting=False), "experiment")
+            except Exception as exc:
+                if time.monotonic() > deadline:
+                    raise RunError(f"cannot reach the experiment's router on {endpoint}: "
+                                   f"{exc}") from None
+                time.sleep(0.2)
+
+    def _wait_subscribed(self, bus: Any, stack: Stack, key: str, what: str,
+                         timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not bus.wait_for_subscribers(key, 1.0):
+            stack.check()
+            if time.monotonic() > deadline:
+                raise RunError(f"{what} did not subscribe to {key} within {timeout_s:g} s")
+
+    def _graph_valid(self, inputs: dict[str, Any]) -> bool:
+        from relay.messages import CameraGraph, DecodeError
+
+        try:
+            state = json.loads(self.graph_state.read_text())
+            graph = CameraGraph.from_json(self.graph_path.read_bytes())
+        except (OSError, ValueError, DecodeError):
+            return False
+        return state == inputs and not graph_complete(graph, self.cycle)
+
+    def _query_graph(self, bus: Any, keys: Any) -> Any:
+        from relay.messages import CameraGraph, DecodeError
+
+        for _key, payload in bus.query(keys.graph(), timeout_s=5.0):
+            with contextlib.suppress(DecodeError, ValueError):
+                return CameraGraph.from_json(payload)
+        return None
+
+    def _learn_graph(self, bus: Any, keys: Any, watch: Watch, stack: Stack,
+                     masks: dict[str, np.ndarray]) -> None:
+        import dataclasses
+
+        from relay.detector.collect import CollectSettings
+        from relay.detector.model import Detector, load_checkpoint
+        from relay.install import ProgressBar, network_walk, walk_boundary
+        from relay.messages import Status, encode
+
+        s = self.s
+        base = CollectSettings()
+        rng = random.Random(s.seed)
+        deadline = time.perf_counter() + s.graph_wall_s
+        detectors = {}
+        for cam in self.cameras:
+            ck = load_checkpoint(s.dir / "models" / f"{cam}.pt")
+            detectors[cam] = (Detector(ck.model, cam), (ck.config.frame_w, ck.config.frame_h))
+        rounds = 0
+        missing = ["nothing learned yet"]
+        while missing and time.perf_counter() < deadline:
+            graph = self._query_graph(bus, keys)
+            without = ({n for n in graph.nodes} - {e.src for e in graph.edges}
+                       if graph is not None else set(self.cameras))
+            # Cameras without edges first; then all of them again (routes still missing).
+            order = [c for c in self.cameras if c in without] or list(self.cameras)
+            for cam in order:
+                if time.perf_counter() >= deadline:
+                    break
+                stack.check()
+                rounds += 1
+                linked = ({e.dst for e in graph.edges if e.src == cam} if graph is not None
+                          else set())
+                others = [c for c in self.cameras if c != cam and c not in linked]
+                starts = (shared_points(self.world, cam, others or
+                                        [c for c in self.cameras if c != cam])
+                          or floor_points(self.world, cam))
+                if not starts:
+                    raise RunError(f"camera {cam} sees no free floor point to walk from")
+                x, y = rng.choice(starts)
+                place(bus, keys, watch, ROBOT, x, y, rng.uniform(-math.pi, math.pi))
+                detector, size = detectors[cam]
+                boundary = walk_boundary(s.dir / "masks" / f"{cam}.png", None, size,
+                                         base.boundary_margin_px)
+                # Announced as driving: the fast clock then waits for the walk's commands.
+                self._status(bus, keys, watch, "driving", cam, encode, Status)
+                try:
+                    walk = network_walk(
+                        bus, keys, cam, ROBOT, s.dir / "graph" / "walks" / f"{rounds:03d}",
+                        detector, boundary, dataclasses.replace(
+                            base, walk_frames=s.walk_frames, seed=s.seed + rounds),
+                        30.0, ProgressBar(), self.say)
+                finally:
+                    self._status(bus, keys, watch, "idle", "", encode, Status)
+                graph = self._fresh_graph(bus, keys)
+                missing = graph_complete(graph, self.cycle) if graph else ["no graph"]
+                self.say(f"graph: walk {rounds} in camera {cam} (robot seen in "
+                         f"{walk['walk_seen_share']:.0%}): {len(graph.edges) if graph else 0} "
+                         f"edges" + (f"; missing: {', '.join(missing[:4])}" if missing else
+                                     "; complete"))
+                if not missing:
+                    break
+        if missing:
+            raise RunError(f"the graph is incomplete after {s.graph_wall_s:g} s of walks "
+                           f"({', '.join(missing[:4])}); raise --graph-wall-s or improve the "
+                           "detectors")
+
+    def _fresh_graph(self, bus: Any, keys: Any) -> Any:
+        """The graph once the service has clustered the walk's co-detections."""
+        time.sleep(0)  # yield to the subscriber threads
+        before = self._query_graph(bus, keys)
+        deadline = time.monotonic() + 5.0
+        graph = before
+        while time.monotonic() < deadline:
+            graph = self._query_graph(bus, keys)
+            if graph is not None and before is not None and graph.revision != before.revision:
+                break
+            time.sleep(0.5)  # the service rebuilds once a second (wall); nothing to await
+        return graph
+
+    def _status(self, bus: Any, keys: Any, watch: Watch, state: str, cam: str, encode: Any,
+                status_cls: Any) -> None:
+        stamp = watch.truth.stamp_ns if watch.truth is not None else 0
+        bus.publish(keys.status(ROBOT), encode(status_cls(ROBOT, stamp, state, "graph-walk",
+                                                          cam)), latest_only=False)
+
+
+# -- command line ---------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    from relay.runtime import ArgumentParser
+
+    p = ArgumentParser(prog="relay experiment", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="default", help="scenario file or shipped name")
+    p.add_argument("--dir", type=Path, help="working directory, cached between runs "
+                                            "(default: experiment/<scenario>)")
+    p.add_argument("--cycles", type=int, default=1, help="runs of the destination cycle")
+    p.add_argument("--seed", type=int, default=0, help="seed of destinations and walks")
+    p.add_argument("--cycle", nargs="+", metavar="CAM", help="destination cameras (default: "
+                   "the paper's 7 5 3 7 4 8 6 where they exist, else every camera)")
+    p.add_argument("--collect", action="append", default=[], metavar="KEY=VALUE",
+                   help="install data-collection setting (as relay install)")
+    p.add_argument("--train", action="append", default=[], metavar="KEY=VALUE",
+                   help="install training setting (as relay install)")
+    p.add_argument("--walk-frames", type=int, default=300,
+                   help="frames per graph-learning walk in one camera")
+    p.add_argument("--graph-wall-s", type=float, default=900.0,
+                   help="give up learning the graph after this long (wall s)")
+    p.add_argument("--traversal-wall-s", type=float, default=900.0,
+                   help="a traversal with no outcome after this long stops the run (wall s)")
+    p.add_argument("--step-timeout-s", type=float, default=5.0,
+                   help="the simulator's longest lockstep wait for the pipeline (wall s)")
+    p.add_argument("--csv", type=Path, help="write one row per traversal here")
+    p.add_argument("--json", type=Path, help="write the table, figures and records here")
+    p.add_argument("--record", type=Path, metavar="FILE.rrd",
+                   help="record the protocol in Rerun (relay run viz --save FILE.rrd)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    s = Settings(scenario=args.scenario, dir=args.dir or Path("experiment") / Path(
+        args.scenario).stem, cycles=args.cycles, seed=args.seed,
+        cycle=tuple(args.cycle or ()), collect=args.collect, train=args.train,
+        walk_frames=args.walk_frames, graph_wall_s=args.graph_wall_s,
+        traversal_wall_s=args.traversal_wall_s, step_timeout_s=args.step_timeout_s,
+        csv=args.csv, json=args.json, record=args.record)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _interrupt)
+    wall0, cpu0 = time.perf_counter(), _cpu_s()
+    try:
+        exp = Experiment(s)
+        result = exp.run()
+    except KeyboardInterrupt:
+        print("relay experiment: interrupted; every process stopped, cached steps kept",
+              file=sys.stderr, flush=True)
+        return 130
+    except (RunError, ExperimentError, ValueError, OSError) as exc:
+        print(f"relay experiment: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    print()
+    print(result.table_text())
+    result.write(s.csv, s.json)
+    wall, cpu = time.perf_counter() - wall0, _cpu_s() - cpu0
+    steps = ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in exp.timings.items())
+    print(f"\nwall {wall:.0f} s ({steps}); CPU {cpu:.0f} s (this process and its children)")
+    if s.record is not None and s.record.is_file():
+        from relay import viz
+
+        print("relay experiment: " + viz.open_instructions(s.record))
+    return 0
+
+
+def _cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _interrupt(_signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+__all__ = ["BusRunner", "Experiment", "Settings", "Stack", "Watch", "main"]

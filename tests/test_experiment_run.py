@@ -1,0 +1,245 @@
+"""The bus-based experiment runner's bookkeeping, on a fake bus with a scripted planner/sim."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+
+import numpy as np
+import pytest
+
+from edge.sim.scenario import load_scenario
+from edge.sim.world import World
+from edge.sim_node import resolve_scenario
+from relay.experiment import Destination, Leg, run_protocol
+from relay.experiment_run import (
+    BusRunner,
+    RunError,
+    Stack,
+    Watch,
+    attach,
+    default_cycle,
+    graph_complete,
+)
+from relay.fakebus import FakeBus
+from relay.keys import Keys
+from relay.messages import (
+    CameraGraph,
+    CmdVel,
+    Goal,
+    HandoverEdge,
+    SimCameraTruth,
+    SimCollision,
+    SimPlace,
+    SimTruth,
+    Status,
+    decode,
+    encode,
+)
+
+K = Keys()
+R = "tb2"
+
+
+class ScriptedSim:
+    """Answers a place with truth there, a traversal goal with moves, an outcome and truth.
+
+    ``script[goal cam]`` = (state, detail, error_px, collisions, premove_ticks, drive_ticks).
+    Message time advances 100 ms per tick.
+    """
+
+    def __init__(self, bus: FakeBus, script: dict[str, tuple]) -> None:
+        self.bus, self.script = bus, script
+        self.now_ns = 1_000_000_000
+        self.pose = (0.0, 0.0, 0.0)
+        self.cams: tuple[SimCameraTruth, ...] = ()
+        bus.subscribe(K.sim("robot", R, "place"), self.on_place)
+        bus.subscribe(K.traverse(R), self.on_goal)
+        self.goals: list[Goal] = []
+
+    def pub(self, key, msg) -> None:
+        self.bus.publish(key, encode(msg), latest_only=False)
+
+    def truth(self) -> None:
+        self.pub(K.sim("truth"), SimTruth(R, self.now_ns, self.pose, (0.0, 0.0), self.cams))
+
+    def tick(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.now_ns += 100_000_000
+            self.truth()
+
+    def on_place(self, _key, payload) -> None:
+        p = decode(payload, SimPlace)
+        self.pose = (p.x, p.y, p.theta)
+        self.truth()
+
+    def on_goal(self, _key, payload) -> None:
+        goal = decode(payload, Goal)
+        self.goals.append(goal)
+        if goal.cam not in self.script:
+            return  # a planner that never answers
+        state, detail, error, collisions, premove_ticks, drive_ticks = self.script[goal.cam]
+        self.pub(K.status(R), Status(R, self.now_ns, "planning", goal.goal_id))
+        self.pub(K.cmd_vel(R), CmdVel(R, 0.0, 0.0, self.now_ns, 1, goal.cam))  # not a move
+        self.tick(premove_ticks)
+        first_move = self.now_ns
+        self.pub(K.cmd_vel(R), CmdVel(R, 0.3, 0.0, self.now_ns, 2, goal.cam))
+        for _ in range(collisions):
+            self.pub(K.sim("collision"), SimCollision(R, self.now_ns, self.pose, "wall"))
+        self.tick(drive_ticks)
+        self.cams = (SimCameraTruth(goal.cam, True, 1.0, (0, 0, 1, 1),
+                                    (goal.u + error, goal.v), 0.0),)
+        self.pub(K.status(R), Status(R, self.now_ns, state, goal.goal_id, goal.cam,
+                                     detail=detail, handovers=1))
+        self.last_first_move_ns = first_move
+        self.tick(12)  # the runner scores the position a second after the outcome
+
+
+@pytest.fixture(scope="module")
+def two_rooms():
+    return World.from_scenario(load_scenario(resolve_scenario("two_rooms")), 0)
+
+
+def make_runner(world, script, masks=None):
+    bus = FakeBus()
+    sim = ScriptedSim(bus, script)
+    watch = Watch()
+    ticks = iter(range(10**6))
+
+    def clock() -> float:  # each read 10 ms later
+        return 0.01 * next(ticks)
+
+    attach(bus, K, watch, R, clock)
+    masks = masks or {c: np.full((480, 640), 255, np.uint8) for c in world.camera_ids}
+    runner = BusRunner(bus, K, world, masks, watch, R, traversal_wall_s=5.0,
+                       log=lambda _s: None, clock=clock)
+    return runner, sim, watch
+
+
+def dest(i, cam, world_xy=(1.0, 1.0)):
+    return Destination(i, cam, 300.0, 200.0, world_xy)
+
+
+def test_traversal_time_counts_from_the_first_move_and_scores_on_truth(two_rooms):
+    a, b = two_rooms.camera_ids[:2]
+    runner, sim, _w = make_runner(two_rooms, {b: ("succeeded", "", 3.0, 0, 4, 50)})
+    sim.truth()
+    rec = runner.traverse(Leg(1, 0, dest(0, a), dest(1, b)))
+    assert rec.state == "succeeded" and rec.collisions == 0
+    assert rec.traversal_s == pytest.approx(5.0)  # 50 ticks of 100 ms, planning excluded
+    assert rec.final_error_px == pytest.approx(3.0)
+    # Clock reads 10 ms apart: goal sent, the zero command (not a move), the first move.
+    assert rec.premove_s == pytest.approx(0.02)
+    assert rec.handovers == 1 and rec.succeeded()
+    goal = sim.goals[-1]
+    assert (goal.cam, goal.u, goal.v) == (b, 300.0, 200.0)
+
+
+def test_collisions_misses_and_failure_reasons_are_failures(two_rooms):
+    a, b, c = two_rooms.camera_ids[:3]
+    runner, sim, _w = make_runner(two_rooms, {
+        a: ("succeeded", "", 1.0, 2, 1, 10),  # bumped into something on the way
+        b: ("succeeded", "", 7.5, 0, 1, 10),  # stopped too far from the target
+        c: ("failed", "lost: no camera sees the robot", 0.0, 0, 1, 10)})
+    sim.truth()
+    hit = runner.traverse(Leg(1, 0, dest(0, c), dest(1, a)))
+    far = runner.traverse(Leg(1, 1, dest(1, a), dest(2, b)))
+    lost = runner.traverse(Leg(1, 2, dest(2, b), dest(0, c)))
+    assert (hit.collisions, hit.failure()) == (2, "collision")
+    assert far.failure() == "missed target"
+    assert (lost.state, lost.reason, lost.failure()) == ("failed", "lost", "lost")
+
+
+def test_no_outcome_is_an_error_not_a_record(two_rooms):
+    a, b = two_rooms.camera_ids[:2]
+    runner, _sim, _w = make_runner(two_rooms, {})  # the planner never answers
+    runner.traversal_wall_s = 0.2
+    with pytest.raises(RunError, match="no outcome"):
+        runner.traverse(Leg(1, 0, dest(0, a), dest(1, b)))
+
+
+def test_destinations_are_free_floor_inside_the_view_and_the_learned_mask(two_rooms):
+    cams = list(two_rooms.camera_ids)
+    masks = {}
+    for cam in cams:  # the learned region: only the left half of each image
+        m = np.zeros((480, 640), np.uint8)
+        m[:, :320] = 255
+        masks[cam] = m
+    runner, _sim, _w = make_runner(two_rooms, {}, masks)
+    picked = runner.choose_destinations(cams, random.Random(3))
+    assert [d.cam for d in picked] == cams
+    for d in picked:
+        assert d.u < 320
+        two_rooms.place_robot(*d.world, 0.0)
+        t = two_rooms.truth(d.cam)
+        assert t.visible and t.visible_fraction >= 0.999
+        assert math.dist(t.center, (d.u, d.v)) < 25.0  # the heading moves the centre a little
+    again, _s, _w = make_runner(two_rooms, {}, masks)
+    assert again.choose_destinations(cams, random.Random(3)) == picked
+
+
+def test_protocol_over_the_fake_bus_writes_the_table(two_rooms, tmp_path):
+    cams = list(two_rooms.camera_ids)
+    script = {cams[0]: ("succeeded", "", 0.5, 0, 2, 30),
+              cams[1]: ("failed", "timeout: 600 s", 0.0, 0, 2, 30),
+              cams[2]: ("succeeded", "", 1.0, 0, 2, 40)}
+    runner, sim, _w = make_runner(two_rooms, script)
+    sim.truth()
+    result = run_protocol(runner, cycle=cams, runs=2, seed=1)
+    assert result.successes == 4  # every traversal into cams[1] failed
+    assert result.human_s is not None and all(h > 0 for h in result.human_s)
+    result.write(tmp_path / "e.csv", tmp_path / "e.json")
+    rows = (tmp_path / "e.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * len(cams)
+    body = json.loads((tmp_path / "e.json").read_text())
+    assert body["summary"]["successes"] == 4
+    # Traversal i drives to destination i + 1: into cams[1], cams[2], then back to cams[0].
+    assert body["table_s"][0] == [None, pytest.approx(4.0), pytest.approx(3.0)]
+    # The first destination's floor point is where the robot was set down.
+    assert sim.pose[:2] == pytest.approx(result.destinations[0].world)
+    assert "x" in result.table_text()
+
+
+def test_graph_completeness():
+    def edge(a, b):
+        return HandoverEdge(a, b, (1.0, 1.0), (2.0, 2.0), 20)
+
+    g = CameraGraph(("1", "2", "3"), (edge("1", "2"), edge("2", "1")))
+    assert graph_complete(g, ("1", "2")) == ["camera 3 has no edges"]
+    assert "no route 1->3" in graph_complete(g, ("1", "3"))
+    full = CameraGraph(("1", "2", "3"), (edge("1", "2"), edge("2", "3"), edge("3", "1")))
+    assert graph_complete(full, ("1", "2", "3")) == []
+
+
+def test_default_cycle():
+    assert default_cycle("default", [str(i) for i in range(3, 9)]) == (
+        "7", "5", "3", "7", "4", "8", "6")
+    assert default_cycle("two_rooms", ["A", "B", "C"]) == ("A", "B", "C")
+
+
+def test_stack_stops_its_children(tmp_path):
+    stack = Stack(tmp_path / "logs", grace_s=5.0)
+    proc = stack.start("router", "router", "--listen", "tcp/127.0.0.1:0")
+    stack.check()
+    stack.close()
+    assert proc.poll() is not None
+    with pytest.raises(RunError, match="exited"):
+        stack.procs.append(("gone", proc))
+        stack.check()
+
+
+def test_the_simulator_places_the_robot_for_the_scorer(two_rooms):
+    from edge.sim_node import SimNode, SimSettings
+    from relay.fakebus import OperatorHarness
+
+    node = SimNode(SimSettings(scenario="two_rooms", clock="fast"))
+    harness = OperatorHarness(node)
+    key = K.sim("robot", R, "place")
+    harness.send(key, SimPlace(R, 2.0, 1.5, 0.5))
+    assert node.world.robot_pose() == pytest.approx((2.0, 1.5, 0.5))
+    before = node.world.robot_pose()
+    for bad in (SimPlace("other", 2.0, 1.5, 0.0), SimPlace(R, math.nan, 1.5, 0.0),
+                SimPlace(R, -50.0, 1.5, 0.0)):  # another robot, not finite, off the floor
+        harness.send(key, bad)  # refused (counted as a handler error), nothing moves
+        assert node.world.robot_pose() == pytest.approx(before)
