@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Robot-Relay's two entry points. Each creates or reuses ./.venv by itself.
-#   ./run.sh demo [relay demo options]   the main job (the demo dataflow, end to end)
+#   ./run.sh demo [relay demo options]   the main job (the simulated building, end to end)
 #   ./run.sh test [pytest options]       the test suite
 set -euo pipefail
 cd "$(dirname "$0")"

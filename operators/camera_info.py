@@ -31,7 +31,7 @@ from types import MappingProxyType
 from typing import Any
 
 from relay import messages, runtime
-from relay.bus import QueryRequest
+from relay.bus import QueryRequest, answer_query
 from relay.config import require_finite, setting
 from relay.drivable import (
     DrivableError,
@@ -204,20 +204,8 @@ class CameraInfoService:
 
     def _on_query(self, request: QueryRequest) -> None:  # Zenoh thread
         counter = f"query:{self.ctx.keys.info('*')}"
-        try:
-            replies = self.answer(request.key)
-        except QueryError as exc:
-            request.reply_err(str(exc))
-            self.ctx.stats.bump(counter, "decode_errors", str(exc))
-        except Exception as exc:  # a bug must not leave the querier waiting
-            request.reply_err(f"camera-info error: {type(exc).__name__}: {exc}")
-            self.ctx.stats.bump(counter, "handler_errors", str(exc))
-        else:
-            for key, payload in replies:
-                request.reply(key, payload)
-            self.ctx.stats.bump(counter, "handled")
-        finally:
-            request.done()
+        answer_query(request, lambda: self.answer(request.key), QueryError, "camera-info",
+                     lambda kind, detail: self.ctx.stats.bump(counter, kind, detail))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -63,7 +63,7 @@ import cv2
 import numpy as np
 
 from relay import runtime
-from relay.config import setting
+from relay.config import merge_repeated_flag, setting
 from relay.control import ControllerSettings, HeadingController
 from relay.drivable import DrivableError, decode_mask_png, load_mask
 from relay.field import Field, FieldError, make_field
@@ -440,34 +440,12 @@ def _traversal(goal_id: str) -> str | None:
     return head if sep and head else None
 
 
-def _merge_repeated(argv: list[str], flag: str) -> list[str]:
-    """``--cam 7 --cam 8`` -> ``--cam 7 8`` (argparse keeps only the last of repeated
-    ``nargs='*'`` flags)."""
-    values: list[str] = []
-    rest: list[str] = []
-    i, seen = 0, False
-    while i < len(argv):
-        arg = argv[i]
-        if arg == flag:
-            seen = True
-            i += 1
-            while i < len(argv) and not argv[i].startswith("-"):
-                values.append(argv[i])
-                i += 1
-            continue
-        if arg.startswith(flag + "="):
-            seen = True
-            values.append(arg.split("=", 1)[1])
-        else:
-            rest.append(arg)
-        i += 1
-    return [*rest, flag, *values] if seen else rest
 
 
 def main(argv: list[str] | None = None) -> int:
     import sys
 
-    args = _merge_repeated(list(sys.argv[1:] if argv is None else argv), "--cam")
+    args = merge_repeated_flag(list(sys.argv[1:] if argv is None else argv), "--cam")
 
     def factory(cfg: ControllerOperatorSettings) -> Controller:
         if not cfg.cam:

@@ -38,7 +38,7 @@ import msgpack
 import numpy as np
 
 from relay import messages, runtime
-from relay.bus import QueryRequest
+from relay.bus import QueryRequest, answer_query
 from relay.camgraph import CamGraph, edge_json
 from relay.codetect_store import StoreError, read_records
 from relay.config import require_finite, setting
@@ -299,20 +299,9 @@ class GraphService:
     # --- queries -------------------------------------------------------------------------
     def _on_query(self, request: QueryRequest) -> None:  # Zenoh thread
         counter = f"query:{self.ctx.keys.graph()}/**"
-        try:
-            replies = self.answer(request.key, request.parameters)
-        except QueryError as exc:
-            request.reply_err(str(exc))
-            self.ctx.stats.bump(counter, "decode_errors", str(exc))
-        except Exception as exc:  # a bug must not leave the querier waiting
-            request.reply_err(f"graph service error: {type(exc).__name__}: {exc}")
-            self.ctx.stats.bump(counter, "handler_errors", str(exc))
-        else:
-            for key, payload in replies:
-                request.reply(key, payload)
-            self.ctx.stats.bump(counter, "handled")
-        finally:
-            request.done()
+        answer_query(request, lambda: self.answer(request.key, request.parameters), QueryError,
+                     "graph service",
+                     lambda kind, detail: self.ctx.stats.bump(counter, kind, detail))
 
     def answer(self, key_expr: str, parameters: str) -> list[tuple[str, bytes]]:
         """Replies to a query on ``key_expr`` (may hold wildcards); QueryError if none."""

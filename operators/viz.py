@@ -40,7 +40,7 @@ import numpy as np
 
 from relay import messages, runtime
 from relay import viz as draw
-from relay.config import setting
+from relay.config import merge_repeated_flag, setting
 from relay.drivable import DrivableError, decode_mask_png, load_mask, sidecar_path
 from relay.field import FieldError, make_field
 from relay.keys import check_name
@@ -602,29 +602,6 @@ def _last_strip(track: collections.deque) -> list[tuple[float, float]]:
     return strip
 
 
-def _merge_repeated(argv: list[str], flag: str) -> list[str]:
-    """``--cam 7 --cam 8`` -> ``--cam 7 8`` (argparse keeps only the last of repeated
-    ``nargs='*'`` flags)."""
-    values: list[str] = []
-    rest: list[str] = []
-    seen = False
-    i = 0
-    while i < len(argv):
-        arg = argv[i]
-        if arg == flag:
-            seen = True
-            i += 1
-            while i < len(argv) and not argv[i].startswith("-"):
-                values.append(argv[i])
-                i += 1
-            continue
-        if arg.startswith(flag + "="):
-            seen = True
-            values.append(arg.split("=", 1)[1])
-        else:
-            rest.append(arg)
-        i += 1
-    return [*rest, flag, *values] if seen else rest
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -632,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = list(sys.argv[1:] if argv is None else argv)
     for flag in ("--cam", "--rerun-connect"):
-        args = _merge_repeated(args, flag)
+        args = merge_repeated_flag(args, flag)
 
     def factory(cfg: VizSettings) -> Viz:
         spec = cfg.sinks()

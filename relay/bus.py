@@ -39,6 +39,29 @@ class QueryRequest:
 QueryCallback = Callable[[QueryRequest], None]
 
 
+def answer_query(request: QueryRequest, answer: Callable[[], list[tuple[str, bytes]]],
+                 expected: type[Exception], service: str,
+                 count: Callable[[str, str], None]) -> None:
+    """Reply to ``request`` with ``answer()``'s (key, payload) pairs. An ``expected`` error
+    (a bad selector, an unknown camera) becomes an error reply with its message; any other
+    exception an error reply naming ``service``, so a bug never leaves the querier waiting.
+    ``count(kind, detail)`` records handled / decode_errors / handler_errors."""
+    try:
+        replies = answer()
+    except expected as exc:
+        request.reply_err(str(exc))
+        count("decode_errors", str(exc))
+    except Exception as exc:
+        request.reply_err(f"{service} error: {type(exc).__name__}: {exc}")
+        count("handler_errors", str(exc))
+    else:
+        for key, payload in replies:
+            request.reply(key, payload)
+        count("handled", "")
+    finally:
+        request.done()
+
+
 class Handle(Protocol):
     def undeclare(self) -> None: ...
 

@@ -138,3 +138,27 @@ def _coerce(name: str, tp: Any, value: Any) -> Any:
             not isinstance(value, inner) or (inner is int and isinstance(value, bool))):
         raise ConfigError(f"{name}: expected {inner.__name__}, got {value!r}")
     return value
+
+
+def merge_repeated_flag(argv: list[str], flag: str) -> list[str]:
+    """``--cam 7 --cam 8`` -> ``--cam 7 8`` (argparse keeps only the last of repeated
+    ``nargs='*'`` flags)."""
+    values: list[str] = []
+    rest: list[str] = []
+    i, seen = 0, False
+    while i < len(argv):
+        arg = argv[i]
+        if arg == flag:
+            seen = True
+            i += 1
+            while i < len(argv) and not argv[i].startswith("-"):
+                values.append(argv[i])
+                i += 1
+            continue
+        if arg.startswith(flag + "="):
+            seen = True
+            values.append(arg.split("=", 1)[1])
+        else:
+            rest.append(arg)
+        i += 1
+    return [*rest, flag, *values] if seen else rest

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from operators.controller import Controller, ControllerOperatorSettings, _merge_repeated
+from operators.controller import Controller, ControllerOperatorSettings
 from relay import config
 from relay.control import HeadingController
 from relay.drivable import save_mask
@@ -282,10 +282,10 @@ def test_stale_detection_is_ignored(mask_dir):
 
 
 def test_repeated_cam_flags_merge():
-    assert _merge_repeated(["--robot", "tb2", "--cam", "7", "--cam=8", "--cam", "9", "10",
-                            "--mask-dir", "m"], "--cam") == \
+    argv = ["--robot", "tb2", "--cam", "7", "--cam=8", "--cam", "9", "10", "--mask-dir", "m"]
+    assert config.merge_repeated_flag(argv, "--cam") == \
         ["--robot", "tb2", "--mask-dir", "m", "--cam", "7", "8", "9", "10"]
-    assert _merge_repeated(["--robot", "x"], "--cam") == ["--robot", "x"]
+    assert config.merge_repeated_flag(["--robot", "x"], "--cam") == ["--robot", "x"]
 
 
 def test_mask_margin_keeps_the_centre_off_the_boundary_but_not_off_the_goal(mask_dir):
