@@ -130,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-seconds", type=float, default=TrainSettings().max_seconds,
                     help="s of CPU time at most per model")
     ap.add_argument("--walk-frames", type=int, default=CollectSettings().walk_frames)
+    ap.add_argument("--paste-frames", type=int, default=TrainSettings().paste_frames,
+                    help="copy-paste frames for position training (0: spins only)")
     ap.add_argument("--quiet", action="store_true", help="no training progress lines")
     a = ap.parse_args(argv)
     path = Path(a.scenario)
@@ -139,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     world = World(sc)
     cams = a.cameras or world.camera_ids
     out = a.out or Path(tempfile.mkdtemp(prefix="relay-detector-"))
-    ts = TrainSettings(threads=a.threads, max_seconds=a.train_seconds)
+    ts = TrainSettings(threads=a.threads, max_seconds=a.train_seconds,
+                       paste_frames=a.paste_frames)
     cs = CollectSettings(walk_frames=a.walk_frames)
     cb = (lambda *_: None) if a.quiet else None
     rows = []

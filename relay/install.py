@@ -517,7 +517,8 @@ class Installer:
         data.begin("position", settings)
         t0 = time.perf_counter()
         self._threads()
-        pdata = position_data(data.root, self.train.val_fraction)
+        pdata = position_data(data.root, self.train.val_fraction, self.train.paste_frames,
+                              self.train.seed)
         h, w = pdata.frames[0].shape[:2]
         try:
             cfg = DetectorConfig(frame_w=w, frame_h=h)

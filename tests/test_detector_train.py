@@ -37,7 +37,12 @@ from relay.detector.train import (
     TrainSettings,
     _orient_batch,
     _orient_context,
+    background_image,
+    paste,
+    pasted_frames,
     position_data,
+    robot_cutout,
+    size_by_row,
     train_orientation,
     train_position,
 )
@@ -245,3 +250,43 @@ def test_orientation_augmentation_turns_crop_and_label_alike() -> None:
         a = math.atan2(vv.mean() - cv_, uu.mean() - cu)
         err.append(abs(math.degrees(wrap_angle(a - float(ang[k])))))
     assert max(err) < 8.0, err  # turned, mirrored and shifted crops keep their labels
+
+
+def test_pasted_robots_are_labelled_where_they_were_pasted(world: World, spin_dir) -> None:
+    data = position_data(spin_dir, 0.2)
+    bg = background_image(spin_dir)
+    a, _b = size_by_row(data)
+    assert a > 0  # farther (higher in the view) -> smaller
+    i = int(np.nonzero(np.isfinite(data.centers[:, 0]))[0][0])
+    cut = robot_cutout(data.frames[i], bg, data.boxes[i], data.centers[i])
+    assert cut is not None
+    # Moved by (+60, -40) px and shrunk to 0.7: the pixels that change are the robot's,
+    # inside the box the label gives, and the box is the source box moved and scaled alike.
+    c = data.centers[i] + (60.0, -40.0)
+    out, box = paste(bg, cut, c, 0.7)
+    changed = np.abs(out.astype(int) - bg.astype(int)).max(2) > 25
+    vv, uu = np.nonzero(changed)
+    assert len(uu) > 0.15 * (box[2] - box[0]) * (box[3] - box[1])
+    inside = (uu >= box[0] - 1) & (uu <= box[2] + 1) & (vv >= box[1] - 1) & (vv <= box[3] + 1)
+    assert inside.mean() > 0.95
+    src = data.boxes[i]
+    np.testing.assert_allclose(box, np.r_[c + 0.7 * (src[:2] - data.centers[i]),
+                                          c + 0.7 * (src[2:] - data.centers[i])])
+    # The robot's middle lands on the labelled centre (the centre is the robot's, not the
+    # box's, so compare against where the source's changed pixels sat relative to it).
+    src_changed = np.abs(data.frames[i].astype(int) - bg.astype(int)).max(2) > 25
+    sv, su = np.nonzero(src_changed[int(src[1]):int(src[3]) + 1, int(src[0]):int(src[2]) + 1])
+    src_off = np.array([su.mean() + int(src[0]), sv.mean() + int(src[1])]) - data.centers[i]
+    np.testing.assert_allclose([uu.mean(), vv.mean()], c + 0.7 * src_off, atol=2.0)
+
+    add = pasted_frames(data, bg, 12, np.random.default_rng(5))
+    assert add is not None and len(add.frames) == 12 and not add.val.any()
+    h, w = bg.shape[:2]
+    for f, box in zip(add.frames, add.boxes, strict=True):
+        assert 0 <= box[0] < box[2] <= w and 0 <= box[1] < box[3] <= h
+        diff = cv2.blur(np.abs(f.astype(np.float32) - bg).max(2), (9, 9))
+        v, u = np.unravel_index(int(np.argmax(diff)), diff.shape)
+        assert box[0] - 4 <= u <= box[2] + 4 and box[1] - 4 <= v <= box[3] + 4
+    both = position_data(spin_dir, 0.2, paste_frames=12)
+    assert len(both.frames) == len(data.frames) + 12
+    assert both.val.sum() == data.val.sum()  # the held-out frames stay real

@@ -13,6 +13,13 @@ The PositionNet is fully convolutional, so it is trained on ``patch`` x ``patch`
 of the downscaled frame (a third of the pixels of a whole frame per sample) and applied to
 whole frames.
 
+Five spins show the robot at five places only; without more, the detector misses it where
+it looks smaller than in any spin (far floor near the top of the view). So the position
+set (for the PositionNet and the refiner) gets ``paste_frames`` copy-paste frames: the robot
+cut from spin frames by background subtraction, scaled by the size-by-image-row line the
+spins give, pasted onto robot-free frames at random places (:func:`pasted_frames`). The
+held-out frames stay real.
+
 The orientation estimator learns from the walk's heading-from-motion labels
 (:func:`relay.detector.labels.headings_from_segments`, one robust line fit per straight
 run: labels within a fraction of a degree of truth). A walk labels only as many distinct
@@ -82,6 +89,7 @@ class TrainSettings:
     neg_share: float = 0.3  # share of position/refiner samples without the robot
     threads: int = 1
     orient_rotate_deg: float = 45.0  # orientation crops turned by up to this (deg)
+    paste_frames: int = 300  # synthetic position frames: spin robots pasted elsewhere
 
 
 def print_progress(stage: str, step: int, total: int, info: dict[str, float]) -> None:
@@ -141,8 +149,10 @@ def _split(n: int, frac: float) -> np.ndarray:
     return v
 
 
-def position_data(root: Path, val_fraction: float) -> PositionData:
-    """Spin and negative chunks of one camera as one labelled set."""
+def position_data(root: Path, val_fraction: float, paste_frames: int = 0,
+                  seed: int = 0) -> PositionData:
+    """Spin and negative chunks of one camera as one labelled set, plus ``paste_frames``
+    training frames with a spin robot pasted elsewhere (:func:`pasted_frames`)."""
     frames, centers, boxes, val = [], [], [], []
     for ch in load_kind(root, "spins"):
         f = unpack_jpegs(ch)
@@ -158,8 +168,173 @@ def position_data(root: Path, val_fraction: float) -> PositionData:
         val.append(_split(len(f), val_fraction))
     if not frames:
         raise RuntimeError(f"{root}: no spin or negative chunks")
-    return PositionData(frames, np.concatenate(centers).astype(np.float64),
+    data = PositionData(frames, np.concatenate(centers).astype(np.float64),
                         np.concatenate(boxes).astype(np.float64), np.concatenate(val))
+    if paste_frames > 0:
+        add = pasted_frames(data, background_image(root), paste_frames,
+                            np.random.default_rng([seed, 51]))
+        if add is not None:
+            data = PositionData(data.frames + add.frames, np.r_[data.centers, add.centers],
+                                np.r_[data.boxes, add.boxes], np.r_[data.val, add.val])
+    return data
+
+
+# -- copy-paste augmentation ----------------------------------------------------------------
+#
+# Five spins show the robot at five places; far parts of the floor (small robot near the
+# top of the view) are never seen, and the detector misses the robot there. The camera is
+# fixed, so the empty scene is known: the robot is cut from spin frames by background
+# subtraction, scaled by the size the spins show at each image row, and pasted onto
+# robot-free frames at new places, labelled where it was pasted.
+
+@dataclass(frozen=True)
+class Cutout:
+    """The robot of one spin frame: a window of the frame with its alpha mask."""
+
+    rgb: np.ndarray  # (h, w, 3) uint8
+    alpha: np.ndarray  # (h, w) float32 in [0, 1]
+    center: np.ndarray  # (2,) labelled centre, window px
+    box: np.ndarray  # (4,) labelled box, window px
+    v: float  # labelled centre row in the frame (px)
+
+
+def robot_cutout(frame: np.ndarray, background: np.ndarray, box: np.ndarray,
+                 center: np.ndarray, lo: float = 6.0, hi: float = 18.0) -> Cutout | None:
+    """The robot of a labelled frame, or None where background subtraction does not find
+    it (occluded, or looks like the floor). The mask is the connected blob of pixels that
+    differ from the empty scene nearest the labelled centre, so sensor noise and other
+    changes elsewhere in the window are left behind."""
+    h, w = frame.shape[:2]
+    side = max(box[2] - box[0], box[3] - box[1])
+    pad = 0.3 * side + 3
+    x0, y0 = max(0, math.floor(box[0] - pad)), max(0, math.floor(box[1] - pad))
+    x1, y1 = min(w, math.ceil(box[2] + pad)), min(h, math.ceil(box[3] + pad))
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    f = frame[y0:y1, x0:x1].astype(np.float32)
+    b = background[y0:y1, x0:x1].astype(np.float32)
+    gain = float(np.median(f.sum(2) + 1.0) / max(np.median(b.sum(2) + 1.0), 1.0))
+    diff = np.abs(f - gain * b).max(2)
+    on = cv2.morphologyEx((diff > (lo + hi) / 2).astype(np.uint8), cv2.MORPH_CLOSE,
+                          np.ones((5, 5), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(on, connectivity=8)
+    if n < 2:
+        return None
+    ys, xs = np.nonzero(lab)
+    cu, cv_ = center[0] - x0, center[1] - y0
+    k = int(lab[ys, xs][np.argmin((xs - cu) ** 2 + (ys - cv_) ** 2)])
+    blob = lab == k
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    if stats[k, cv2.CC_STAT_AREA] < 0.25 * area:
+        return None  # most of the robot not found: occluded or floor-coloured
+    blob = cv2.dilate(blob.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    alpha = np.clip((diff - lo) / max(hi - lo, 1e-3), 0.0, 1.0)
+    alpha = np.where(blob, np.maximum(alpha, cv2.erode(blob.astype(np.uint8),
+                                                       np.ones((3, 3), np.uint8))), 0.0)
+    return Cutout(frame[y0:y1, x0:x1].copy(), alpha.astype(np.float32),
+                  np.array([cu, cv_]), np.asarray(box, np.float64) - (x0, y0, x0, y0),
+                  float(center[1]))
+
+
+def size_by_row(data: PositionData) -> tuple[float, float] | None:
+    """(a, b) of the robot's image size s = a v + b (s = sqrt of the box area, v the centre
+    row) fitted over the spins (one point per place), or None without a usable fit. On a
+    flat floor seen by a pinhole camera the size falls linearly towards the horizon."""
+    lab = np.isfinite(data.centers[:, 0])
+    if lab.sum() < 2:
+        return None
+    v = data.centers[lab, 1]
+    s = np.sqrt(np.prod(data.boxes[lab, 2:] - data.boxes[lab, :2], axis=1))
+    # One point per place: frames are grouped by rounded centre.
+    keys = np.round(data.centers[lab] / 4.0)
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    pv = np.array([v[inv == g].mean() for g in range(inv.max() + 1)])
+    ps = np.array([s[inv == g].mean() for g in range(inv.max() + 1)])
+    if len(pv) < 2 or np.ptp(pv) < 20:
+        return None
+    a, b = np.polyfit(pv, ps, 1)
+    return (float(a), float(b)) if a > 0 else None
+
+
+def paste(base: np.ndarray, cut: Cutout, center: np.ndarray, scale: float,
+          brightness: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``base`` with the cutout scaled by ``scale`` about its centre and moved so that the
+    centre lands on ``center`` (full-res px); returns (frame, box)."""
+    h, w = base.shape[:2]
+    ch, cw = cut.alpha.shape
+    # Window px j -> frame px center + scale * (j - cut.center); ROI at (ox, oy).
+    ox = math.floor(center[0] - scale * cut.center[0]) - 1
+    oy = math.floor(center[1] - scale * cut.center[1]) - 1
+    rw, rh = math.ceil(scale * cw) + 3, math.ceil(scale * ch) + 3
+    m = np.array([[scale, 0, center[0] - ox - scale * cut.center[0]],
+                  [0, scale, center[1] - oy - scale * cut.center[1]]])
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    rgb = cv2.warpAffine(cut.rgb, m, (rw, rh), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+    al = cv2.warpAffine(cut.alpha, m, (rw, rh), flags=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)[..., None]
+    out = base.copy()
+    fx0, fy0, fx1, fy1 = max(ox, 0), max(oy, 0), min(ox + rw, w), min(oy + rh, h)
+    if fx1 > fx0 and fy1 > fy0:
+        a = al[fy0 - oy:fy1 - oy, fx0 - ox:fx1 - ox]
+        r = rgb[fy0 - oy:fy1 - oy, fx0 - ox:fx1 - ox].astype(np.float32) * brightness
+        roi = out[fy0:fy1, fx0:fx1].astype(np.float32)
+        out[fy0:fy1, fx0:fx1] = np.clip(a * r + (1 - a) * roi, 0, 255).astype(np.uint8)
+    box = np.r_[center + scale * (cut.box[:2] - cut.center),
+                center + scale * (cut.box[2:] - cut.center)]
+    return out, box
+
+
+def pasted_frames(data: PositionData, background: np.ndarray, n: int,
+                  rng: np.random.Generator, every: int = 3) -> PositionData | None:
+    """``n`` training frames (val False): a robot cut from a training spin frame (every
+    ``every``-th) pasted on a robot-free frame (a negative, else the empty scene) at a
+    random place whose row gives the size (:func:`size_by_row`), from half the smallest
+    size the spins show down the view to the bottom of the frame, fully inside it.
+    Fewer where the robot fits few places; None when no robot can be cut out or placed."""
+    h, w = background.shape[:2]
+    lab = np.nonzero(~data.val & np.isfinite(data.centers[:, 0]))[0][::every]
+    cuts = [c for i in lab if (c := robot_cutout(data.frames[i], background, data.boxes[i],
+                                                 data.centers[i])) is not None]
+    if not cuts:
+        return None
+    negs = np.nonzero(~np.isfinite(data.centers[:, 0]))[0]
+    fit = size_by_row(data)
+    sizes = np.sqrt(np.prod(data.boxes[lab, 2:] - data.boxes[lab, :2], axis=1))
+    if fit is not None:
+        a, b = fit
+        v_top = max(0.0, (0.5 * float(sizes.min()) - b) / a)
+    else:
+        v_top = 0.0
+    v_top = min(v_top, h - 1.0)
+    frames, centers, boxes = [], [], []
+    for _ in range(20 * n):  # bounded: a robot as large as the frame fits nowhere
+        if len(frames) >= n:
+            break
+        cut = cuts[rng.integers(len(cuts))]
+        for _ in range(50):
+            c = np.array([rng.uniform(0, w), rng.uniform(v_top, h)])
+            if fit is not None:
+                scale = (fit[0] * c[1] + fit[1]) / (fit[0] * cut.v + fit[1])
+            else:
+                scale = math.exp(rng.normal(0, 0.2))
+            if not 0.35 <= scale <= 1.3:  # far from the source size: blur / too few px
+                continue
+            box = np.r_[c + scale * (cut.box[:2] - cut.center),
+                        c + scale * (cut.box[2:] - cut.center)]
+            if box[0] >= 1 and box[1] >= 1 and box[2] <= w - 2 and box[3] <= h - 2:
+                break
+        else:
+            continue
+        base = data.frames[negs[rng.integers(len(negs))]] if negs.size else background
+        f, box = paste(base, cut, c, scale, float(rng.uniform(0.9, 1.1)))
+        frames.append(f)
+        centers.append(c)
+        boxes.append(box)
+    if not frames:
+        return None
+    return PositionData(frames, np.array(centers), np.array(boxes),
+                        np.zeros(len(frames), bool))
 
 
 def background_image(root: Path, max_frames: int = 41) -> np.ndarray:
@@ -661,7 +836,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     model = DetectorModel(cfg)
     background = background_image(root)
     model.set_background(background)
-    pdata = position_data(root, train.val_fraction)
+    pdata = position_data(root, train.val_fraction, train.paste_frames, train.seed)
     metrics: dict[str, Any] = {}
     metrics.update(train_position(model, pdata, train, cb))
     metrics.update(train_refiner(model, pdata, train, cb))
