@@ -56,8 +56,10 @@ SCENARIO = """\
   robot: { start: { x: 3.5, y: 1.8, theta_deg: 0 } },
 }
 """
+# Training is bounded by steps, not by its CPU-time budget (set far above what the steps
+# take), so the install is the same on a fast and a slow machine.
 TINY = ["--collect", "n_spins=3", "--collect", "n_negatives=40", "--collect",
-        "walk_frames=800", "--train", "max_seconds=20", "--train", "max_steps=400"]
+        "walk_frames=800", "--train", "max_seconds=600", "--train", "max_steps=250"]
 
 
 @pytest.fixture(scope="session")
