@@ -31,7 +31,7 @@ from types import MappingProxyType
 from typing import Any
 
 from relay import messages, runtime
-from relay.bus import QueryRequest, answer_query
+from relay.bus import QueryRequest, answer_query, undeclare_all
 from relay.config import require_finite, setting
 from relay.drivable import (
     DrivableError,
@@ -130,11 +130,7 @@ class CameraInfoService:
             ctx.serve(expr, lambda key, params: self.answer(key))
 
     def on_stop(self) -> None:
-        for handle in self.handles:
-            try:
-                handle.undeclare()
-            except Exception as exc:  # the session may already be closing
-                self.ctx.log.debug("undeclare failed: %s", exc)
+        undeclare_all(self.handles)
         self.handles.clear()
 
     # --- masks ---------------------------------------------------------------------------

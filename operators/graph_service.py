@@ -38,7 +38,7 @@ import msgpack
 import numpy as np
 
 from relay import messages, runtime
-from relay.bus import QueryRequest, answer_query
+from relay.bus import QueryRequest, answer_query, undeclare_all
 from relay.camgraph import CamGraph, edge_json
 from relay.codetect_store import StoreError, read_records
 from relay.config import require_finite, setting
@@ -157,11 +157,7 @@ class GraphService:
         return self._changes()
 
     def on_stop(self) -> None:
-        for handle in self.handles:
-            try:
-                handle.undeclare()
-            except Exception as exc:  # the session may already be closing
-                self.ctx.log.debug("undeclare failed: %s", exc)
+        undeclare_all(self.handles)
         self.handles.clear()
 
     # --- learning ------------------------------------------------------------------------

@@ -505,7 +505,7 @@ class Experiment:
 
     # -- steps --------------------------------------------------------------------------------
     def run(self) -> ExperimentResult:
-        from relay.bus import ZenohBus, ZenohOptions, free_loopback_endpoint
+        from relay.bus import ZenohBus, ZenohOptions, free_loopback_endpoint, undeclare_all
         from relay.drivable import load_mask
         from relay.keys import Keys
 
@@ -584,9 +584,7 @@ class Experiment:
             self.timings["protocol_s"] = time.perf_counter() - t4
             stack.check()
         finally:
-            for h in handles:
-                with contextlib.suppress(Exception):
-                    h.undeclare()
+            undeclare_all(handles)
             if bus is not None:
                 with contextlib.suppress(Exception):
                     bus.close()

@@ -70,7 +70,7 @@ import cv2
 import numpy as np
 
 from relay.atomic import write_atomic
-from relay.detector.collect import CollectSettings, chunks, save_chunk
+from relay.detector.collect import CollectSettings, WalkChunk, chunks, save_chunk
 from relay.detector.train import TrainSettings
 
 MANIFEST_VERSION = 1
@@ -917,8 +917,8 @@ def network_walk(bus: Any, keys: Any, cam: str, robot: str, root: Path, detector
         bus.publish(cmd_key, encode(CmdVel(robot, float(v), float(w), stamp_ns, seq, cam)),
                     latest_only=False)
 
-    buf: dict[str, list] = {n: [] for n in ("jpeg", "stamp", "seen", "c", "b", "cmd",
-                                            "straight")}
+    jpegs: list[bytes] = []
+    chunk = WalkChunk()
     lost_frames, held, stamps = 0, 0, []
     try:
         first = []  # five frames give the frame rate (from stamps); the robot waits
@@ -956,24 +956,12 @@ def network_walk(bus: Any, keys: Any, cam: str, robot: str, root: Path, detector
             send(v, w, last_stamp)
             stamps.append(f.stamp_ns)
             lost_frames += not o.seen
-            buf["jpeg"].append(f.jpeg)
-            buf["stamp"].append(f.stamp_ns)
-            buf["seen"].append(o.seen)
-            buf["c"].append(o.center if o.seen else (np.nan, np.nan))
-            buf["b"].append(o.bbox if o.seen else (np.nan,) * 4)
-            buf["cmd"].append((v, w))
-            buf["straight"].append(straight)
-            if len(buf["jpeg"]) >= s.chunk_frames or i == n_new - 1:
-                save_chunk(root / f"walk_{k:03d}.npz", **pack_raw_jpegs(buf["jpeg"]),
-                           stamp_ns=np.array(buf["stamp"], np.int64),
-                           seen=np.array(buf["seen"], bool),
-                           det_center=np.array(buf["c"], np.float32),
-                           det_box=np.array(buf["b"], np.float32),
-                           cmd=np.array(buf["cmd"], np.float32),
-                           straight=np.array(buf["straight"], bool))
+            jpegs.append(f.jpeg)
+            chunk.add(f.stamp_ns, o.seen, o.center, o.bbox, v, w, straight)
+            if len(chunk) >= s.chunk_frames or i == n_new - 1:
+                chunk.save(root / f"walk_{k:03d}.npz", pack_raw_jpegs(jpegs))
+                jpegs.clear()
                 k += 1
-                for items in buf.values():
-                    items.clear()
             bar("walk", have + i + 1, s.walk_frames)
     finally:
         handle.undeclare()

@@ -365,6 +365,45 @@ def _label_error_summary(errs: list[np.ndarray]) -> dict[str, Any]:
             "walk_label_err_p95_deg": round(float(np.percentile(e, 95)), 2)}
 
 
+class WalkChunk:
+    """The walk frames being recorded into one chunk: per frame its stamp, the detection,
+    the command and whether the robot was driving straight (the heading labels' input).
+    The frames themselves are kept by the caller (rendered images or received JPEGs)."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self.stamp: list[int] = []
+        self.seen: list[bool] = []
+        self.center: list[tuple[float, float]] = []
+        self.box: list[tuple[float, ...]] = []
+        self.cmd: list[tuple[float, float]] = []
+        self.straight: list[bool] = []
+
+    def __len__(self) -> int:
+        return len(self.stamp)
+
+    def add(self, stamp_ns: int, seen: bool, center: Any, bbox: Any, v: float, w: float,
+            straight: bool) -> None:
+        self.stamp.append(stamp_ns)
+        self.seen.append(seen)
+        self.center.append(center if seen else (np.nan, np.nan))
+        self.box.append(bbox if seen else (np.nan,) * 4)
+        self.cmd.append((v, w))
+        self.straight.append(straight)
+
+    def save(self, path: Path, jpegs: dict[str, np.ndarray]) -> None:
+        """Write the chunk (atomically, with the packed frames) and start a new one."""
+        save_chunk(path, **jpegs, stamp_ns=np.array(self.stamp, np.int64),
+                   seen=np.array(self.seen, bool),
+                   det_center=np.array(self.center, np.float32),
+                   det_box=np.array(self.box, np.float32),
+                   cmd=np.array(self.cmd, np.float32),
+                   straight=np.array(self.straight, bool))
+        self.clear()
+
+
 def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSettings,
                  boundary: np.ndarray | None = None, start_xy: tuple[float, float] | None = None,
                  progress: Progress | None = None, log: Callable[[str], None] | None = None
@@ -389,8 +428,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
         start_xy = tuple(spin_locations(world, cam, 1, rng)[0])
     world.place_robot(start_xy[0], start_xy[1], float(rng.uniform(-math.pi, math.pi)))
     walker = _Walker(boundary, s, fps, rng)
-    buf: dict[str, list] = {k_: [] for k_ in ("frame", "stamp", "seen", "c", "b", "cmd",
-                                               "straight")}
+    frames: list[np.ndarray] = []
+    chunk = WalkChunk()
     resets, t0, err, missed = 0, time.perf_counter(), [], 0
     true_heading: list[float] = []  # scoring only: the labels' error in the summary
     label_err: list[np.ndarray] = []
@@ -405,36 +444,24 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
             err.append(math.dist(o.center, t.center))
         true_heading.append(t.heading_img if t.heading_img is not None else math.nan)
         missed += (not o.seen) and t.visible_fraction >= 0.99
-        buf["frame"].append(frame)
-        buf["stamp"].append(world.time_ns)
-        buf["seen"].append(o.seen)
-        buf["c"].append(o.center if o.seen else (np.nan, np.nan))
-        buf["b"].append(o.bbox if o.seen else (np.nan,) * 4)
-        buf["cmd"].append((v, w))
-        buf["straight"].append(straight)
+        frames.append(frame)
+        chunk.add(world.time_ns, o.seen, o.center, o.bbox, v, w, straight)
         if walker.unseen > 10 * fps:
             world.place_robot(start_xy[0], start_xy[1], float(rng.uniform(-math.pi, math.pi)))
             walker.unseen, resets = 0, resets + 1
         world.set_command(v, w)
         world.step(1.0 / fps)
-        if len(buf["frame"]) >= s.chunk_frames or i == n_new - 1:
-            save_chunk(root / f"walk_{k:03d}.npz", **pack_jpegs(buf["frame"], q),
-                       stamp_ns=np.array(buf["stamp"], np.int64),
-                       seen=np.array(buf["seen"], bool),
-                       det_center=np.array(buf["c"], np.float32),
-                       det_box=np.array(buf["b"], np.float32),
-                       cmd=np.array(buf["cmd"], np.float32),
-                       straight=np.array(buf["straight"], bool))
-            lab = headings_from_segments(np.array(buf["c"], np.float64),
-                                         np.array(buf["stamp"], np.int64),
-                                         np.array(buf["straight"], bool))
+        if len(chunk) >= s.chunk_frames or i == n_new - 1:
+            lab = headings_from_segments(np.array(chunk.center, np.float64),
+                                         np.array(chunk.stamp, np.int64),
+                                         np.array(chunk.straight, bool))
+            chunk.save(root / f"walk_{k:03d}.npz", pack_jpegs(frames, q))
+            frames.clear()
             ok = np.isfinite(lab)
             label_err.append(np.degrees(np.abs(wrap_angle(lab[ok] -
                                                           np.array(true_heading)[ok]))))
             true_heading.clear()
             k += 1
-            for v_ in buf.values():
-                v_.clear()
             if progress:
                 progress("walk", have + i + 1, s.walk_frames)
     world.set_command(0.0, 0.0)

@@ -226,6 +226,19 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def _track_arrays(centres: np.ndarray, stamps: np.ndarray, straight_mask: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three per-frame arrays of a walk track as float/float/bool, shapes checked."""
+    c = np.asarray(centres, np.float64)
+    t = np.asarray(stamps, np.float64)
+    s = np.asarray(straight_mask, bool)
+    n = len(c)
+    if c.shape != (n, 2) or t.shape != (n,) or s.shape != (n,):
+        raise ValueError(f"centres (N, 2), stamps (N,), straight_mask (N,); got {c.shape}, "
+                         f"{t.shape}, {s.shape}")
+    return c, t, s
+
+
 def headings_from_track(centres: np.ndarray, stamps: np.ndarray, straight_mask: np.ndarray,
                         min_step_px: float = 0.8, window: int = 9,
                         max_turn_deg: float = 10.0, max_resid_px: float = 2.0,
@@ -245,13 +258,8 @@ def headings_from_track(centres: np.ndarray, stamps: np.ndarray, straight_mask: 
     turn or the curve while coming out of one) or when the centres leave the fitted line by
     more than ``max_resid_px`` RMS (a bad detection).
     """
-    c = np.asarray(centres, np.float64)
-    t = np.asarray(stamps, np.float64)
-    s = np.asarray(straight_mask, bool)
+    c, t, s = _track_arrays(centres, stamps, straight_mask)
     n = len(c)
-    if c.shape != (n, 2) or t.shape != (n,) or s.shape != (n,):
-        raise ValueError(f"centres (N, 2), stamps (N,), straight_mask (N,); got {c.shape}, "
-                         f"{t.shape}, {s.shape}")
     if window < 3 or window % 2 == 0:
         raise ValueError(f"window: must be odd and >= 3, got {window}")
     out = np.full(n, np.nan)
@@ -307,13 +315,8 @@ def headings_from_segments(centres: np.ndarray, stamps: np.ndarray, straight_mas
     ``max_resid_px``, or the directions of its two halves differ by more than
     ``max_turn_deg`` (it was not straight after all, e.g. a collision turned it).
     """
-    c = np.asarray(centres, np.float64)
-    t = np.asarray(stamps, np.float64)
-    s = np.asarray(straight_mask, bool)
+    c, t, s = _track_arrays(centres, stamps, straight_mask)
     n = len(c)
-    if c.shape != (n, 2) or t.shape != (n,) or s.shape != (n,):
-        raise ValueError(f"centres (N, 2), stamps (N,), straight_mask (N,); got {c.shape}, "
-                         f"{t.shape}, {s.shape}")
     if min_frames < 3:
         raise ValueError(f"min_frames: must be >= 3, got {min_frames}")
     out = np.full(n, np.nan)
