@@ -265,12 +265,12 @@ class ExperimentResult:
             lines.append(f"  failed: run {where}: {why}")
         lines.append(f"autonomy by time: {100 * s['autonomy_by_time']:.1f} %")
         if s["percent_slower_than_human"] is not None:
-            lines.append(f"slower than the human: {s['percent_slower_than_human']:.1f} % "
-                         f"(mean run {s['mean_run_total_s']:.1f} s vs {s['human_total_s']:.1f}"
-                         f" s; successful traversals only: "
-                         f"{s['percent_slower_successful_only']:.1f} %)")
-        lines.append(f"pre-move computation: mean {1e3 * s['premove_mean_s']:.1f} ms, max "
-                     f"{1e3 * s['premove_max_s']:.1f} ms")
+            lines.append(f"slower than the human: {_fmt(s['percent_slower_than_human'])} % "
+                         f"(mean run {_fmt(s['mean_run_total_s'])} s vs "
+                         f"{_fmt(s['human_total_s'])} s; successful traversals only: "
+                         f"{_fmt(s['percent_slower_successful_only'])} %)")
+        lines.append(f"pre-move computation: mean {_fmt(s['premove_mean_s'], 1e3)} ms, max "
+                     f"{_fmt(s['premove_max_s'], 1e3)} ms")
         return "\n".join(lines)
 
     def to_csv(self) -> str:
@@ -360,3 +360,9 @@ def run_protocol(runner: TraversalRunner, *, cycle: Sequence[str] = DESTINATION_
     n = len(destinations)
     human = [runner.human_time_s(destinations[i], destinations[(i + 1) % n]) for i in range(n)]
     return ExperimentResult(destinations, runs, records, human, success_radius_px)
+
+
+def _fmt(value: float | None, scale: float = 1.0) -> str:
+    """A figure of the summary with one decimal, or "n/a" where it has none (e.g. the
+    successful-only comparison of a run without a successful traversal)."""
+    return "n/a" if value is None else f"{scale * value:.1f}"

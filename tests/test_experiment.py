@@ -300,3 +300,15 @@ def test_no_operator_imports_the_scorer():
             for name in names:
                 assert name != "relay.human_baseline", f"{path.name} imports the scorer"
                 assert name.split(".")[0] != "edge", f"{path.name} imports {name}"
+
+
+def test_the_table_text_of_a_run_without_any_success_says_what_it_cannot_compute():
+    records = [record(1, i, 50.0, state="failed", reason="lost") for i in range(7)]
+    result = ExperimentResult(CYCLE, 1, records, [8.0] * 7)
+    text = result.table_text()
+    # Every leg substituted by the human time: the overall comparison exists (0 %), the
+    # successful-only one has no traversal to compare and is printed as such.
+    assert "successes: 0/7" in text
+    assert result.summary()["percent_slower_successful_only"] is None
+    assert "slower than the human: 0.0 %" in text
+    assert "successful traversals only: n/a %" in text
