@@ -52,6 +52,7 @@ fails with detail ``unreachable ...`` after ``lost_timeout_s`` of message time.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -64,8 +65,14 @@ import numpy as np
 
 from relay import runtime
 from relay.config import merge_repeated_flag, setting
-from relay.control import ControllerSettings, HeadingController
-from relay.drivable import DrivableError, decode_mask_png, load_mask
+from relay.control import ControllerSettings, HeadingController, wrap_angle
+from relay.drivable import (
+    DrivableError,
+    RobotWidth,
+    decode_mask_png,
+    erode_for_robot,
+    load_mask,
+)
 from relay.field import Field, FieldError, make_field
 from relay.keys import check_name
 from relay.messages import CameraInfo, CmdVel, Detection, Goal, Plan, Status
@@ -74,6 +81,7 @@ log = logging.getLogger("relay.controller")
 _CTRL = ControllerSettings()
 FIELD_KINDS = ("geodesic", "potential")
 MASK_SOURCES = ("auto", "dir", "query")
+MOTION_MIN_SPEED_SHARE = 0.3  # commands this share of the cruise speed count as driving
 
 
 @dataclass(frozen=True)
@@ -94,6 +102,23 @@ class ControllerOperatorSettings:
         3.0, "fail as lost after this much wall-clock time (s) without a seen detection "
              "from the camera in control (detections stopped entirely)")
     check_period_s: float = setting(0.25, "period of the wall-clock lost check (s)")
+    stall_s: float = setting(
+        8.0, "fail as stuck when the distance to the target has not shrunk by stall_px for "
+             "this long while commanding (s, message time; the robot is blocked, or the "
+             "detection it steers by is false); 0 = off")
+    stall_px: float = setting(5.0, "progress that resets the stall clock (px)")
+    motion_window_s: float = setting(
+        0.5, "while the robot has driven forward this long (s, message time), the direction "
+             "its detected centre moved over that time is its heading; 0 = off")
+    motion_min_px: float = setting(3.0, "least displacement over the window that gives a "
+                                        "heading from motion (px)")
+    motion_override_deg: float = setting(
+        45.0, "use the heading from motion instead of the detector's when they differ by "
+              "more than this (deg): a front/back confusion or a bad estimate far away")
+    coast_s: float = setting(
+        0.3, "when the camera in control misses the robot, repeat the last command this "
+             "long (s, message time) and then command a stop; every detection of that camera "
+             "is answered, so the robot's watchdog and a lockstep simulator never wait")
     linear_speed: float = setting(_CTRL.linear_speed, "cruise linear speed (m/s)")
     max_angular_speed: float = setting(_CTRL.max_angular_speed, "|w| limit (rad/s)")
     kp: float = setting(_CTRL.kp, "proportional gain (rad/s of w per rad of heading error)")
@@ -114,6 +139,12 @@ class ControllerOperatorSettings:
              "robot's half-width in px plus the 5-10 px between the detected top-of-base "
              "centre and the floor point under it")
 
+    robot_margin_share: float = setting(
+        0.5, "keep the detected centre this share of the robot's half-width (at its image "
+             "row, from the mask sidecar's robot_width, measured on the install's spins) plus "
+             "robot_margin_extra_px inside the mask, except near the goal; 0 = off")
+    robot_margin_extra_px: float = setting(3.0, "added to the robot-width margin (px)")
+
     def __post_init__(self) -> None:
         check_name(self.robot, "robot id")
         for cam in self.cam:
@@ -130,12 +161,33 @@ class ControllerOperatorSettings:
                              f"got {self.field!r}")
         if not (math.isfinite(self.mask_margin_px) and 0 <= self.mask_margin_px <= 100):
             raise ValueError(f"mask_margin_px must be in [0, 100] px, got {self.mask_margin_px}")
+        if not 0 <= self.robot_margin_share <= 2:
+            raise ValueError(f"robot_margin_share must be in [0, 2], got "
+                             f"{self.robot_margin_share}")
+        if not (math.isfinite(self.robot_margin_extra_px) and
+                0 <= self.robot_margin_extra_px <= 50):
+            raise ValueError(f"robot_margin_extra_px must be in [0, 50] px, got "
+                             f"{self.robot_margin_extra_px}")
         if not 0 <= self.field_cache <= 256:
             raise ValueError(f"field_cache must be in [0, 256], got {self.field_cache}")
         for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s", "query_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0 s, got {value}")
+        if not (math.isfinite(self.stall_s) and self.stall_s >= 0):
+            raise ValueError(f"stall_s must be finite and >= 0 s, got {self.stall_s}")
+        if not (math.isfinite(self.stall_px) and self.stall_px > 0):
+            raise ValueError(f"stall_px must be finite and > 0 px, got {self.stall_px}")
+        if not (math.isfinite(self.motion_window_s) and self.motion_window_s >= 0):
+            raise ValueError(f"motion_window_s must be finite and >= 0 s, got "
+                             f"{self.motion_window_s}")
+        if not (math.isfinite(self.motion_min_px) and self.motion_min_px > 0):
+            raise ValueError(f"motion_min_px must be > 0 px, got {self.motion_min_px}")
+        if not 0 <= self.motion_override_deg <= 180:
+            raise ValueError(f"motion_override_deg must be in [0, 180], got "
+                             f"{self.motion_override_deg}")
+        if not (math.isfinite(self.coast_s) and self.coast_s >= 0):
+            raise ValueError(f"coast_s must be finite and >= 0 s, got {self.coast_s}")
         self.controller_settings()  # validates the gains, speeds and radii
 
     def controller_settings(self) -> ControllerSettings:
@@ -163,12 +215,20 @@ class Target:
     last_stamp: int = 0  # newest detection stamp of this camera
     last_center: tuple[float, float] | None = None
     motion_heading: float | None = None
+    through: bool = False  # a waypoint passed at cruise speed (see Goal.through)
+    best_distance: float = math.inf  # px, closest the robot has come to the target
+    progress_stamp: int | None = None  # detection stamp when best_distance last shrank
+    driving_since: int | None = None  # stamp since which every command drove forward
+    track: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
+    last_cmd: tuple[float, float] = (0.0, 0.0)  # (v, w) of the last steering command
+    last_cmd_stamp: int | None = None  # detection stamp it answered
 
 
 @dataclass
 class CameraState:
     cam: str
     mask: np.ndarray | None = None
+    robot_width: RobotWidth | None = None  # from the mask's sidecar, when it has one
     error: str = ""
     controller: HeadingController = field(default_factory=HeadingController)
     #: (u, v) of the target -> its field, newest last; emptied when the mask changes
@@ -185,6 +245,7 @@ class Controller:
         self.cams: dict[str, CameraState] = {}
         self.target: Target | None = None
         self.seq = 0
+        self.heading_overrides = 0  # detections steered by the heading from motion
 
     # --- setup ------------------------------------------------------------------------------
     def setup(self, ctx: runtime.Context) -> None:
@@ -214,7 +275,8 @@ class Controller:
                 assert path is not None
                 if not path.parent.is_dir():
                     raise DrivableError(f"mask directory {s.mask_dir} does not exist")
-                state.mask, _meta = load_mask(path)
+                state.mask, meta = load_mask(path)
+                state.robot_width = _robot_width(meta)
                 source = str(path)
             else:
                 state.mask = self._query_mask(state.cam)
@@ -268,7 +330,8 @@ class Controller:
             robot=self.settings.robot, v=v, w=w, stamp_ns=stamp_ns, seq=self.seq, cam=cam)
 
     def _take(self, cam: str, u: float, v: float, goal_id: str, stamp_ns: int,
-              plan: Plan | None = None, step: int = 0, active: bool = True) -> list:
+              plan: Plan | None = None, step: int = 0, active: bool = True,
+              through: bool = False) -> list:
         """Build the field and make (u, v) in ``cam`` the target; publications to send."""
         state = self.cams[cam]
         steps = len(plan.steps) if plan else 0
@@ -283,7 +346,7 @@ class Controller:
                                  steps=steps, detail=f"bad target in camera {cam}: {exc}")]
         state.controller.reset()
         self.target = Target(cam, u, v, goal_id, fld, plan, step, active,
-                             ref_wall=self.clock())
+                             ref_wall=self.clock(), through=through)
         if not active:
             return []
         return [self._target_status(self.target, "driving", stamp_ns)]
@@ -295,24 +358,51 @@ class Controller:
         fld = state.fields.pop(key, None)
         if fld is None:
             assert state.mask is not None
-            fld = make_field(self.settings.field, self._planning_mask(state.mask, u, v), (u, v))
+            fld = make_field(self.settings.field, self._planning_mask(state, u, v), (u, v))
         if self.settings.field_cache > 0:
             state.fields[key] = fld  # newest last
             while len(state.fields) > self.settings.field_cache:
                 state.fields.pop(next(iter(state.fields)))
         return fld
 
-    def _planning_mask(self, mask: np.ndarray, u: float, v: float) -> np.ndarray:
-        """The stored mask eroded by ``mask_margin_px``, except around the goal: a target
-        near a wall (a handover point, say) stays reachable from the eroded region."""
-        margin = self.settings.mask_margin_px
-        if margin <= 0:
+    def _margin_px(self, state: CameraState, v: float) -> float:
+        """The margin the planning mask keeps at image row ``v`` (px; 0 without one)."""
+        s = self.settings
+        if state.robot_width is not None and s.robot_margin_share > 0:
+            return s.robot_margin_share * float(state.robot_width.at(v)) + \
+                s.robot_margin_extra_px
+        return max(s.mask_margin_px, 0.0)
+
+    def _planning_mask(self, state: CameraState, u: float, v: float) -> np.ndarray:
+        """The stored mask eroded by ``mask_margin_px``, or by the robot's width at each row
+        (``robot_margin_share``, when the sidecar has it), except around the goal: a target
+        near a wall (a handover point, say) stays reachable from the eroded region. If the
+        erosion would cut the goal off from most of its floor (a narrow doorway on the
+        way), the stored mask is used as it is."""
+        mask = state.mask
+        assert mask is not None
+        s = self.settings
+        width = state.robot_width if s.robot_margin_share > 0 else None
+        if width is not None:
+            scaled = RobotWidth(s.robot_margin_share * width.a, s.robot_margin_share * width.b)
+            eroded = erode_for_robot(mask, scaled, s.robot_margin_extra_px)
+            margin = float(scaled.at(v)) + s.robot_margin_extra_px
+        elif s.mask_margin_px > 0:
+            margin = s.mask_margin_px
+            size = 2 * math.ceil(margin) + 1
+            eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                               (size, size)))
+        else:
             return mask
-        size = 2 * math.ceil(margin) + 1
-        eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
         near_goal = np.zeros_like(mask)
         cv2.circle(near_goal, (round(u), round(v)), math.ceil(2 * margin), 255, -1)
-        return np.where((eroded > 0) | ((near_goal > 0) & (mask > 0)), mask, 0).astype(np.uint8)
+        planned = np.where((eroded > 0) | ((near_goal > 0) & (mask > 0)), mask, 0)
+        planned = planned.astype(np.uint8)
+        if _goal_region_area(planned, u, v) < KEEP_GOAL_REGION * _goal_region_area(mask, u, v):
+            self.ctx.log.info("camera %s: the margin would cut the goal (%.0f, %.0f) off; "
+                              "planning on the stored mask", state.cam, u, v)
+            return mask
+        return planned
 
     def _finish(self, state: str, stamp_ns: int, detail: str = "") -> list:
         t = self.target
@@ -341,7 +431,8 @@ class Controller:
                          and _traversal(goal.goal_id) == _traversal(t.goal_id))
         if goal.cam not in self.cams:
             return out  # another camera's controller drives now
-        return out + self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns)
+        return out + self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns,
+                                through=goal.through)
 
     def on_plan(self, key: str, plan: Plan):
         if plan.robot != self.settings.robot or not self.settings.follow_plans:
@@ -352,7 +443,8 @@ class Controller:
             return out  # no step for a camera of ours
         step = plan.steps[index]
         return out + self._take(step.cam, step.u, step.v, plan.goal_id, plan.stamp_ns, plan,
-                                index, active=index == 0)
+                                index, active=index == 0,
+                                through=index < len(plan.steps) - 1)
 
     # --- control ----------------------------------------------------------------------------
     def on_detection(self, key: str, det: Detection):
@@ -370,8 +462,10 @@ class Controller:
             t.ref_wall = self.clock()
             out.append(self._target_status(t, "driving", det.stamp_ns))
         if not det.seen or det.center is None:
-            return out + self._check_stamp_timeout(det.stamp_ns, "lost")
-        heading = det.heading
+            timeout = self._check_stamp_timeout(det.stamp_ns, "lost")
+            return out + (timeout or self._hold(det.stamp_ns))
+        t.track.append((det.stamp_ns, det.center))
+        heading = self._fused_heading(t, det)
         if t.last_center is not None:
             du, dv = det.center[0] - t.last_center[0], det.center[1] - t.last_center[1]
             if math.hypot(du, dv) >= 1.0:
@@ -382,8 +476,10 @@ class Controller:
         state = self.cams[t.cam]
         if heading is None:  # no heading yet: cannot steer, but the robot is not lost
             t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
-            return out
-        cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field)
+            return out + self._hold(det.stamp_ns)
+        cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field,
+                                    through=t.through,
+                                    clearance_bonus_px=self._margin_px(state, det.center[1]))
         if cmd.status == "stale":
             return out
         if cmd.status == "reached":
@@ -394,8 +490,66 @@ class Controller:
                 det.stamp_ns, f"unreachable: robot at ({det.center[0]:.1f}, "
                               f"{det.center[1]:.1f}) cannot reach the target in {t.cam}")
         t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
+        stalled = self._stalled(t, cmd.distance_px, det.stamp_ns)
+        if stalled:
+            return out + stalled
+        t.last_cmd, t.last_cmd_stamp = (cmd.v, cmd.w), det.stamp_ns
+        forward = cmd.v >= MOTION_MIN_SPEED_SHARE * self.settings.linear_speed
+        if not forward:
+            t.driving_since = None
+        elif t.driving_since is None:
+            t.driving_since = det.stamp_ns
         out.append(self._cmd(cmd.v, cmd.w, det.stamp_ns, t.cam))
         return out
+
+    def _fused_heading(self, t: Target, det: Detection) -> float | None:
+        """The detector's heading, unless the robot has been driving forward for the motion
+        window and its centre moved another way (more than ``motion_override_deg``): then
+        the direction of motion, the same evidence the installation labelled headings with.
+        The detector's estimate is kept otherwise: it follows turns without lag."""
+        s = self.settings
+        window = round(s.motion_window_s * 1e9)
+        if window <= 0 or t.driving_since is None or det.stamp_ns - t.driving_since < window:
+            return det.heading
+        start = next((c for stamp, c in t.track if stamp >= det.stamp_ns - window), None)
+        if start is None:
+            return det.heading
+        du, dv = det.center[0] - start[0], det.center[1] - start[1]
+        if math.hypot(du, dv) < s.motion_min_px:
+            return det.heading
+        motion = math.atan2(dv, du)
+        if det.heading is not None and abs(wrap_angle(det.heading - motion)) <= math.radians(
+                s.motion_override_deg):
+            return det.heading
+        self.heading_overrides += 1
+        return motion
+
+    def _stalled(self, t: Target, distance_px: float, stamp_ns: int) -> list:
+        """Fail as stuck when commanding has not brought the robot ``stall_px`` closer for
+        ``stall_s``: a blocked robot, or a false detection that no command moves."""
+        s = self.settings
+        if t.progress_stamp is None or distance_px < t.best_distance - s.stall_px:
+            t.best_distance, t.progress_stamp = distance_px, stamp_ns
+            return []
+        if s.stall_s > 0 and stamp_ns - t.progress_stamp > round(s.stall_s * 1e9):
+            detail = (f"stuck: no progress towards the target in {t.cam} for {s.stall_s:g} s "
+                      f"({distance_px:.0f} px to go)")
+            self.ctx.log.warning("%s", detail)
+            return self._finish("failed", stamp_ns, detail)
+        return []
+
+    def _hold(self, stamp_ns: int) -> list:
+        """The answer to a detection the controller cannot steer from (robot missed, no
+        heading yet): the last command while it is at most ``coast_s`` old, so one missed
+        frame does not jerk the robot, then a stop."""
+        t = self.target
+        assert t is not None
+        fresh = (t.last_cmd_stamp is not None
+                 and stamp_ns - t.last_cmd_stamp <= round(self.settings.coast_s * 1e9))
+        v, w = t.last_cmd if fresh else (0.0, 0.0)
+        if not fresh:
+            t.driving_since = None  # stopped: motion no longer tells the heading
+        return [self._cmd(v, w, stamp_ns, t.cam)]
 
     def _check_stamp_timeout(self, stamp_ns: int, detail: str) -> list:
         t = self.target
@@ -419,7 +573,7 @@ class Controller:
             out = [self._cmd(0.0, 0.0, stamp_ns, t.cam)]
             self.target = None
             return out + self._take(nxt.cam, nxt.u, nxt.v, plan.goal_id, stamp_ns, plan,
-                                    t.step + 1)
+                                    t.step + 1, through=t.step + 2 < len(plan.steps))
         return self._finish("handover", stamp_ns,
                             f"reached step {t.step} in {t.cam}; {nxt.cam} takes over")
 
@@ -432,6 +586,33 @@ class Controller:
                                  self.settings.wall_timeout_s)
             return self._finish("failed", t.last_stamp, "lost")
         return None
+
+
+KEEP_GOAL_REGION = 0.5  # the eroded goal region must keep this share of the stored one
+
+
+def _goal_region_area(mask: np.ndarray, u: float, v: float) -> int:
+    """Pixels of the connected free region of ``mask`` that holds (or is nearest) (u, v)."""
+    _n, labels = cv2.connectedComponents((mask > 0).astype(np.uint8), connectivity=8)
+    row = min(max(round(v), 0), mask.shape[0] - 1)
+    col = min(max(round(u), 0), mask.shape[1] - 1)
+    label = labels[row, col]
+    if label == 0:
+        free = np.argwhere(labels > 0)
+        if not len(free):
+            return 0
+        nearest = free[np.argmin(((free - (row, col)) ** 2).sum(1))]
+        label = labels[tuple(nearest)]
+    return int(np.count_nonzero(labels == label))
+
+
+def _robot_width(meta: dict) -> RobotWidth | None:
+    """The sidecar's ``robot_width`` [a, b] (half-width a + b * row px), if well formed."""
+    value = meta.get("robot_width")
+    if (isinstance(value, list) and len(value) == 2
+            and all(isinstance(x, int | float) and math.isfinite(x) for x in value)):
+        return RobotWidth(float(value[0]), float(value[1]))
+    return None
 
 
 def _traversal(goal_id: str) -> str | None:

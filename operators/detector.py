@@ -24,6 +24,18 @@ config (resolution), data summary and metrics.
   counted (``handler_errors`` on ``checkpoint:<cam>``, one per frame not served), and gets
   no detections at all (never a misleading "not seen"); the other cameras are served as
   usual, and the camera recovers as soon as a valid checkpoint file appears.
+* With ``--heading-track`` the published heading is the camera's heading track
+  (:mod:`relay.detector.track`), not the estimator's raw per-frame answer: a heading
+  about 180 deg off a confident track (a front/back confusion of the small robot crop)
+  is turned around, an implausible jump is limited to ``max_turn_rate``, and the track
+  restarts after ``heading_track_gap_s`` without the robot, when it disagrees with the
+  estimator for several frames in a row, and when the camera's checkpoint is (re)loaded.
+  While the robot moves, the direction of motion of its detected centres settles
+  front/back and replaces an estimate far from it (the robot drives forwards).
+  Off by default: it cuts the open-loop p95 heading error (the t_ columns of the
+  detector evaluation benchmark), but in the closed-loop end-to-end experiment test both
+  traversals missed their target with it and one succeeded without it (the motion
+  direction lags while the robot turns).
 """
 
 from __future__ import annotations
@@ -42,6 +54,7 @@ import torch
 from relay import runtime
 from relay.config import require_finite, setting
 from relay.detector.model import Checkpoint, Detector, DetectorError, load_checkpoint
+from relay.detector.track import HeadingTrack, HeadingTrackSettings
 from relay.keys import check_name
 from relay.messages import Detection, Frame
 
@@ -54,6 +67,14 @@ class DetectorOperatorSettings:
     threads: int = setting(1, "torch threads for inference (CPU cores)")
     error_log_period_s: float = setting(
         30.0, "a camera's unchanged checkpoint problem is logged again at most this often (s)")
+    heading_track: bool = setting(
+        False, "publish the tracked heading (front/back confusions undone), not the raw one "
+               "(off by default: it fails the closed-loop e2e experiment, see the module doc)")
+    max_turn_rate: float = setting(HeadingTrackSettings().max_turn_rate,
+                                   "fastest plausible change of the image heading (rad/s)")
+    heading_track_gap_s: float = setting(
+        HeadingTrackSettings().max_gap_s,
+        "a camera's heading track restarts after the robot was unseen this long (s)")
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -70,6 +91,11 @@ class DetectorOperatorSettings:
         if isinstance(self.threads, bool) or not 1 <= self.threads <= 256:
             raise ValueError(f"threads must be in 1..256, got {self.threads}")
         require_finite(self, "error_log_period_s", above=0, unit=" s")
+        self.track_settings()  # checks the track's settings
+
+    def track_settings(self) -> HeadingTrackSettings:
+        return HeadingTrackSettings(max_turn_rate=self.max_turn_rate,
+                                    max_gap_s=self.heading_track_gap_s)
 
 
 def file_signature(path: Path) -> tuple[int, int, int] | None:
@@ -101,6 +127,7 @@ class CameraModel:
     logged: str = ""  # the last problem logged, and when
     logged_at: float = -float("inf")
     loads: int = 0
+    track: HeadingTrack | None = None  # the heading track, restarted with each load
 
 
 class DetectorOperator:
@@ -147,9 +174,13 @@ class DetectorOperator:
                              f"{frame.height} px, the JPEG is {image.shape[1]}x"
                              f"{image.shape[0]} px")
         out = entry.detector.detect(image, with_heading=entry.with_heading)
+        heading = out.heading if entry.with_heading else None
+        if heading is not None and entry.track is not None:
+            heading = entry.track.update(frame.stamp_ns * 1e-9, heading,
+                                         out.extra.get("opposite_mass"), out.center).heading
         return self.ctx.keys.detection(cam), Detection(
             cam=cam, seq=frame.seq, stamp_ns=frame.stamp_ns, seen=out.seen, bbox=out.bbox,
-            center=out.center, heading=out.heading if entry.with_heading else None,
+            center=out.center, heading=heading,
             score=out.score, width=frame.width, height=frame.height,
             detector=entry.detector.version)
 
@@ -179,6 +210,8 @@ class DetectorOperator:
         entry.problem = ""
         entry.detector = Detector(ck.model, ck.camera_id, ck.version)
         entry.with_heading = heading_trained(ck.data_summary)
+        entry.track = (HeadingTrack(self.settings.track_settings())
+                       if self.settings.heading_track else None)
         entry.loads += 1
         self.ctx.stats.bump(f"checkpoint:{cam}", "handled")
         what = "loaded" if entry.loads == 1 else "reloaded"

@@ -92,6 +92,9 @@ class PlannerOperatorSettings:
                               "long after it was given, and re-plan (s; 0 = off)")
     timeout_s: float = setting(_RELAY.timeout_s, "fail as timeout this long after the goal (s)")
     max_replans: int = setting(_RELAY.max_replans, "re-plans per traversal before it fails")
+    weak_sighting_ratio: float = setting(
+        _RELAY.weak_sighting_ratio, "plan only from cameras whose detection scores at least "
+                                    "this fraction of the best current sighting (0 = any)")
     wall_timeout_s: float = setting(
         10.0, "fail as lost when no detection at all arrives for this much wall-clock time "
               "during a traversal (s; detections stopped, message time cannot advance)")
@@ -123,7 +126,8 @@ class PlannerOperatorSettings:
             locate_timeout_s=self.locate_timeout_s, fresh_s=self.fresh_s,
             camera_silent_s=self.camera_silent_s, settle_s=self.settle_s,
             ack_timeout_s=self.ack_timeout_s,
-            timeout_s=self.timeout_s, max_replans=self.max_replans)
+            timeout_s=self.timeout_s, max_replans=self.max_replans,
+            weak_sighting_ratio=self.weak_sighting_ratio)
 
 
 def parse_graph_reply(payload: bytes) -> CameraGraph:

@@ -54,7 +54,9 @@ class ControllerSettings:
     kd: float = setting(0.1, "derivative gain; rad/s of w per rad/s of error rate (s)")
     linear_speed: float = setting(0.2, "cruise linear speed v; m/s")
     max_angular_speed: float = setting(1.5, "|w| limit of the base; rad/s")
-    goal_radius_px: float = setting(4.0, "stop and report reached within this image distance; px")
+    goal_radius_px: float = setting(
+        3.0, "stop and report reached within this image distance; px (inside the 5 px "
+             "success radius, with room for the detection error)")
     image_yaw_sign: int = setting(
         -1, "d(image heading)/dt per unit w: -1 for a camera looking down at the floor "
             "with v pointing down (see module docstring), +1 for a mirrored image")
@@ -119,8 +121,15 @@ class HeadingController:
         self._last_stamp = self._last_error = self._last = None
 
     def step(self, center: tuple[float, float], heading: float, stamp_ns: int,
-             field: Field) -> ControlCommand:
-        """Command for one detection at ``center`` (px) with image ``heading`` (rad)."""
+             field: Field, *, through: bool = False,
+             clearance_bonus_px: float = 0.0) -> ControlCommand:
+        """Command for one detection at ``center`` (px) with image ``heading`` (rad).
+
+        ``through``: the goal is a waypoint the robot passes (a handover point), so there is
+        no slow-down towards it; it still reports ``reached`` (and stops) inside
+        ``goal_radius_px`` if nobody takes over before. ``clearance_bonus_px`` is added to the
+        field's clearance for the slow-down near obstacles: a field planned on a mask shrunk
+        by a margin would otherwise count the margin twice."""
         s = self.settings
         if self._last_stamp is not None and stamp_ns < self._last_stamp and self._last:
             return dataclasses.replace(self._last, status="stale")
@@ -142,7 +151,9 @@ class HeadingController:
         w = s.image_yaw_sign * (s.kp * error + s.kd * rate)
         w = max(-s.max_angular_speed, min(s.max_angular_speed, w))
 
-        v_cmd = s.linear_speed * (self._speed_factor(error, dist, field.clearance(u, v))
+        v_cmd = s.linear_speed * (self._speed_factor(error, math.inf if through else dist,
+                                                     field.clearance(u, v)
+                                                     + clearance_bonus_px)
                                   if s.guard else 1.0)
         status: Status = "driving" if v_cmd > 0 else "turning"
         self._last_stamp, self._last_error = stamp_ns, error

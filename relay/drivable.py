@@ -470,6 +470,43 @@ class SamBackend:
 # Storage and wire encoding.
 
 
+@dataclass(frozen=True)
+class RobotWidth:
+    """The robot's half-width in the image as a line in the image row: ``a + b * v`` px at
+    row ``v`` (a fixed camera over a flat floor sees the robot grow linearly down the view)."""
+
+    a: float
+    b: float
+
+    def at(self, v: np.ndarray | float) -> np.ndarray | float:
+        return np.maximum(self.a + self.b * np.asarray(v, np.float64), 0.0)
+
+    @classmethod
+    def fit(cls, centers: np.ndarray, boxes: np.ndarray) -> RobotWidth:
+        """Least-squares line through (centre row, box half-width) of labelled boxes, e.g.
+        an install's spins (N x 2 centres, N x 4 boxes x0 y0 x1 y1, px)."""
+        c, b = np.asarray(centers, np.float64), np.asarray(boxes, np.float64)
+        ok = np.isfinite(c).all(1) & np.isfinite(b).all(1)
+        v, half = c[ok, 1], (b[ok, 2] - b[ok, 0]) / 2
+        if len(v) < 2 or np.ptp(v) < 1.0:
+            if not len(v):
+                raise DrivableError("no labelled boxes to measure the robot's width from")
+            return cls(float(np.median(half)), 0.0)  # one row seen: a constant width
+        slope, icpt = np.polyfit(v, half, 1)
+        return cls(float(icpt), float(slope))
+
+
+def erode_for_robot(mask: np.ndarray, width: RobotWidth, extra_px: float = 2.0) -> np.ndarray:
+    """Where the robot's detected centre may go in a mask of the visible floor: pixels at
+    least the robot's half-width at their row (plus ``extra_px``) from the nothing-floor,
+    so its body stays clear of walls and furniture (near the camera the robot is wide, far
+    away narrow; one fixed margin is too little near and closes far doorways)."""
+    free = (np.asarray(mask) > 0).astype(np.uint8)
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, 5)
+    rows = np.arange(free.shape[0], dtype=np.float64)[:, None]
+    return np.where(dist >= width.at(rows) + extra_px, 255, 0).astype(np.uint8)
+
+
 def encode_mask_png(mask: np.ndarray) -> bytes:
     """PNG bytes of a 0/255 mask (for CameraInfo.drivable_png); any nonzero is drivable."""
     if not isinstance(mask, np.ndarray) or mask.ndim != 2 or mask.size == 0:

@@ -91,16 +91,19 @@ class TraversalRecord:
     reason: str = ""  # the planner's failure reason, if it failed
     final_error_px: float | None = None  # detected centre to target when it stopped
     collisions: int = 0  # scorer's count (simulator ground truth, or a bumper)
-    premove_s: float = 0.0  # goal to first command: route search and fields
+    premove_s: float = 0.0  # pre-move computation: goal to the first camera's controller
+    # driving (route search, field, messages), wall s
     handovers: int = 0
     replans: int = 0
+    first_move_s: float = 0.0  # goal to the first moving command: premove_s plus waiting
+    # for the next frame and its detection (wall s)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.traversal_s) and self.traversal_s >= 0):
             raise ExperimentError(f"traversal_s must be finite and >= 0, got "
                                   f"{self.traversal_s}")
-        if self.collisions < 0 or self.premove_s < 0:
-            raise ExperimentError("collisions and premove_s must be >= 0")
+        if self.collisions < 0 or self.premove_s < 0 or self.first_move_s < 0:
+            raise ExperimentError("collisions, premove_s and first_move_s must be >= 0")
 
     @property
     def label(self) -> str:
@@ -212,9 +215,10 @@ class ExperimentResult:
         human = sum(self.human_s[r.index] for r in ok)
         return 100.0 * (sum(r.traversal_s for r in ok) / human - 1.0) if human > 0 else None
 
-    def premove_s(self) -> tuple[float, float]:
-        """Mean and max pre-move computation time over all traversals (s)."""
-        times = [r.premove_s for r in self.records]
+    def premove_s(self, what: str = "premove_s") -> tuple[float, float]:
+        """Mean and max pre-move computation time over all traversals (s); ``what`` =
+        ``first_move_s`` for the time to the first moving command instead."""
+        times = [getattr(r, what) for r in self.records]
         return (sum(times) / len(times), max(times)) if times else (0.0, 0.0)
 
     def _require_complete(self) -> None:
@@ -228,6 +232,7 @@ class ExperimentResult:
     # --- output ------------------------------------------------------------------------------
     def summary(self) -> dict:
         mean_pre, max_pre = self.premove_s()
+        mean_move, max_move = self.premove_s("first_move_s")
         return {
             "traversals": len(self.records), "successes": self.successes,
             "failures": {f"{r.run}/{r.label}": r.failure(self.success_radius_px)
@@ -238,6 +243,7 @@ class ExperimentResult:
             "percent_slower_than_human": self.percent_slower_than_human(),
             "percent_slower_successful_only": self.percent_slower_successful_only(),
             "premove_mean_s": mean_pre, "premove_max_s": max_pre,
+            "first_move_mean_s": mean_move, "first_move_max_s": max_move,
         }
 
     def table_text(self) -> str:
@@ -269,8 +275,11 @@ class ExperimentResult:
                          f"(mean run {_fmt(s['mean_run_total_s'])} s vs "
                          f"{_fmt(s['human_total_s'])} s; successful traversals only: "
                          f"{_fmt(s['percent_slower_successful_only'])} %)")
-        lines.append(f"pre-move computation: mean {_fmt(s['premove_mean_s'], 1e3)} ms, max "
-                     f"{_fmt(s['premove_max_s'], 1e3)} ms")
+        lines.append(f"pre-move computation (route + field): mean "
+                     f"{_fmt(s['premove_mean_s'], 1e3)} ms, max "
+                     f"{_fmt(s['premove_max_s'], 1e3)} ms; first move after mean "
+                     f"{_fmt(s['first_move_mean_s'], 1e3)} ms, max "
+                     f"{_fmt(s['first_move_max_s'], 1e3)} ms")
         return "\n".join(lines)
 
     def to_csv(self) -> str:
@@ -278,7 +287,7 @@ class ExperimentResult:
         buf = io.StringIO()
         fields = ["run", "index", "leg", "src", "dst", "success", "failure", "state",
                   "reason", "traversal_s", "premove_s", "final_error_px", "collisions",
-                  "handovers", "replans"]
+                  "handovers", "replans", "first_move_s"]
         writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
         writer.writeheader()
         for r in sorted(self.records, key=lambda r: (r.run, r.index)):
@@ -289,7 +298,8 @@ class ExperimentResult:
                 "reason": r.reason, "traversal_s": f"{r.traversal_s:.3f}",
                 "premove_s": f"{r.premove_s:.4f}",
                 "final_error_px": "" if r.final_error_px is None else f"{r.final_error_px:.2f}",
-                "collisions": r.collisions, "handovers": r.handovers, "replans": r.replans})
+                "collisions": r.collisions, "handovers": r.handovers, "replans": r.replans,
+                "first_move_s": f"{r.first_move_s:.4f}"})
         return buf.getvalue()
 
     def to_json(self) -> str:

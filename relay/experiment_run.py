@@ -87,6 +87,7 @@ class Settings:
     csv: Path | None = None
     json: Path | None = None
     record: Path | None = None  # Rerun recording of the protocol (relay run viz --save)
+    install_jobs: int | None = None  # cameras installed at once (None: one per core, <= 4)
 
 
 def default_cycle(scenario: str, cameras: Sequence[str]) -> tuple[str, ...]:
@@ -164,22 +165,29 @@ def install_detectors(s: Settings, cameras: Sequence[str], say: Callable[[str], 
     from relay.detector.collect import CollectSettings
     from relay.detector.train import TrainSettings
     from relay.install import (
-        Installer,
-        InstallError,
         ProgressBar,
         apply_overrides,
         check_settings,
+        default_jobs,
+        install_many,
     )
 
     collect = apply_overrides(CollectSettings(), s.collect, "--collect")
     train = apply_overrides(TrainSettings(), s.train, "--train")
     check_settings(collect, train)
-    inst = Installer(s.dir, collect, train, ProgressBar(), say, scenario=s.scenario)
-    for cam in cameras:
-        try:
-            inst.camera(cam)
-        except InstallError as exc:
-            raise RunError(f"install of camera {cam}: {exc}") from None
+    jobs = default_jobs() if s.install_jobs is None else s.install_jobs
+    results = install_many(s.dir, list(cameras), collect, train, s.scenario, jobs, say,
+                           ProgressBar())
+    failed = {cam: r for cam, r in results.items() if isinstance(r, str)}
+    if failed:
+        raise RunError("install of " + "; ".join(f"camera {c}: {e}" for c, e in
+                                                  failed.items()))
+
+
+def detector_shards(cameras: Sequence[str], n: int) -> list[list[str]]:
+    """``cameras`` dealt round-robin into at most ``n`` non-empty shards."""
+    n = max(1, min(n, len(cameras)))
+    return [list(cameras[i::n]) for i in range(n)]
 
 
 def hide_robot(world: Any, cam: str) -> None:
@@ -204,25 +212,42 @@ def hide_robot(world: Any, cam: str) -> None:
 def make_masks(s: Settings, world: Any, cameras: Sequence[str],
                say: Callable[[str], None]) -> None:
     """``DIR/masks/<cam>.png`` from the scenario's prompt pixel (kept when still valid)."""
-    from relay.drivable import DrivableError, load_mask, save_mask, segment_drivable
+    from relay.detector.collect import load_kind
+    from relay.drivable import (
+        DrivableError,
+        RobotWidth,
+        load_mask,
+        save_mask,
+        segment_drivable,
+    )
 
     for cam in cameras:
         path = s.dir / "masks" / f"{cam}.png"
         spec = world.scenario.camera(cam)
         prompt = [float(spec.prompt[0]), float(spec.prompt[1])]
+        # The robot's width per image row, from the install's labelled spins, goes into the
+        # mask's sidecar: the controller keeps the robot's centre that far from the edge.
+        spins = load_kind(s.dir / "data" / cam, "spins")
+        try:
+            width = RobotWidth.fit(np.concatenate([c["centers"] for c in spins]),
+                                   np.concatenate([c["boxes"] for c in spins]))
+        except (DrivableError, ValueError) as exc:
+            raise RunError(f"camera {cam}: the robot's width from its spins: {exc}") from None
+        robot_width = [round(width.a, 3), round(width.b, 5)]
         with contextlib.suppress(DrivableError):
             _mask, meta = load_mask(path)
-            if (meta.get("cam"), meta.get("prompt"), meta.get("scenario")) == (
-                    cam, prompt, s.scenario):
+            if (meta.get("cam"), meta.get("prompt"), meta.get("scenario"),
+                    meta.get("robot_width")) == (cam, prompt, s.scenario, robot_width):
                 continue
         hide_robot(world, cam)
         frames = [world.render(cam) for _ in range(MASK_FRAMES)]
         try:
-            mask = segment_drivable(frames, prompt)
+            floor = segment_drivable(frames, prompt)
         except DrivableError as exc:
             raise RunError(f"drivable mask of camera {cam}: {exc}") from None
-        save_mask(path, mask, {"cam": cam, "prompt": prompt, "backend": "region-grow",
-                               "scenario": s.scenario})
+        save_mask(path, floor, {"cam": cam, "prompt": prompt, "backend": "region-grow",
+                                "scenario": s.scenario, "robot_width": robot_width})
+        mask = floor
         say(f"camera {cam}: drivable mask {path} ({100 * np.count_nonzero(mask) / mask.size:.0f}"
             " % of the image)")
 
@@ -270,13 +295,15 @@ class Watch:
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.statuses: list[Any] = []
+        self.status_wall: list[float] = []  # wall arrival of each of ``statuses``
         self.moves: list[tuple[float, Any]] = []  # (wall arrival, moving CmdVel)
         self.truth: Any = None
         self.collisions = 0
 
-    def on_status(self, status: Any) -> None:
+    def on_status(self, status: Any, wall: float | None = None) -> None:
         with self.cond:
             self.statuses.append(status)
+            self.status_wall.append(time.perf_counter() if wall is None else wall)
             self.cond.notify_all()
 
     def on_cmd(self, cmd: Any, wall: float) -> None:
@@ -319,7 +346,8 @@ def attach(bus: Any, keys: Any, watch: Watch, robot: str,
                 return  # the planner and the sim validate their own; a scorer skips noise
         return on_sample
 
-    return [bus.subscribe(keys.status(robot), decoder(Status, watch.on_status)),
+    return [bus.subscribe(keys.status(robot), decoder(
+                Status, lambda st: watch.on_status(st, clock()))),
             bus.subscribe(keys.cmd_vel(robot), decoder(
                 CmdVel, lambda c: watch.on_cmd(c, clock()))),
             bus.subscribe(keys.sim("truth"), decoder(SimTruth, watch.on_truth)),
@@ -419,7 +447,7 @@ class BusRunner:
         w, dst = self.watch, leg.dst
         goal_id = f"exp-r{leg.run}-{leg.index}-{time.time_ns() % 10**9}"
         with w.cond:
-            collisions0, moves0 = w.collisions, len(w.moves)
+            collisions0, moves0, statuses0 = w.collisions, len(w.moves), len(w.statuses)
             stamp = w.truth.stamp_ns if w.truth is not None else 0
         sent = self.clock()
         self.bus.publish(self.keys.traverse(self.robot),
@@ -432,6 +460,11 @@ class BusRunner:
         with w.cond:
             final = w.outcome(goal_id)
             moves = [m for m in w.moves[moves0:] if m[1].stamp_ns >= stamp]
+            # The first step's controller announcing "driving": the route and its field are
+            # computed (the planner's own status comes before the field is built).
+            driving = [wall for st, wall in zip(w.statuses[statuses0:],
+                                                w.status_wall[statuses0:], strict=True)
+                       if st.state == "driving" and st.goal_id.startswith(goal_id + "#")]
         end_ns = final.stamp_ns
         # The last stop acts after the command latency: score where the robot came to rest.
         w.wait(lambda: w.truth is not None and w.truth.stamp_ns >= end_ns + SETTLE_S * 1e9,
@@ -444,16 +477,26 @@ class BusRunner:
                  if cam_truth is not None and cam_truth.visible and cam_truth.center
                  else None)
         first_ns = moves[0][1].stamp_ns if moves else end_ns
-        premove_s = (moves[0][0] - sent) if moves else 0.0
+        first_move_s = (moves[0][0] - sent) if moves else 0.0
+        premove_s = (driving[0] - sent) if driving else first_move_s
         reason = final.detail.split(":", 1)[0].strip() if final.state == "failed" else ""
         record = TraversalRecord(leg.run, leg.index, leg.src.cam, dst.cam, final.state,
                                  max(0.0, (end_ns - first_ns) / 1e9), reason, error,
-                                 collisions, max(0.0, premove_s), final.handovers)
+                                 collisions, max(0.0, premove_s), final.handovers,
+                                 first_move_s=max(0.0, first_move_s))
         self.log(f"run {leg.run} {leg.label}: {final.state} {reason} "
                  f"{record.traversal_s:.1f} s, error "
                  f"{'-' if error is None else f'{error:.1f}'} px, {collisions} collision(s), "
-                 f"{final.handovers} handover(s), pre-move {1e3 * record.premove_s:.0f} ms"
+                 f"{final.handovers} handover(s), pre-move {1e3 * record.premove_s:.0f} ms "
+                 f"(first move {1e3 * record.first_move_s:.0f} ms)"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
+        if final.state != "succeeded":
+            with w.cond:
+                trail = [st for st in w.statuses
+                         if st.goal_id.split("#", 1)[0] == goal_id]
+            for st in trail[-12:]:  # how it went wrong: the planner's last statuses
+                self.log(f"    {st.state:<9} camera {st.cam or '-'} step {st.step}/{st.steps}: "
+                         f"{st.detail}")
         return record
 
     def _abort(self, goal_id: str) -> None:
@@ -484,6 +527,8 @@ class Experiment:
         for name in ("walk_frames",):
             if getattr(s, name) < 1:
                 raise RunError(f"{name} must be >= 1")
+        if s.install_jobs is not None and s.install_jobs < 1:
+            raise RunError(f"--install-jobs must be >= 1, got {s.install_jobs}")
         for name in ("graph_wall_s", "traversal_wall_s", "step_timeout_s"):
             if not (math.isfinite(getattr(s, name)) and getattr(s, name) > 0):
                 raise RunError(f"{name} must be > 0 s")
@@ -507,6 +552,7 @@ class Experiment:
     def run(self) -> ExperimentResult:
         from relay.bus import ZenohBus, ZenohOptions, free_loopback_endpoint, undeclare_all
         from relay.drivable import load_mask
+        from relay.install import default_jobs
         from relay.keys import Keys
 
         s = self.s
@@ -537,9 +583,15 @@ class Experiment:
             bus = self._open_bus(ZenohBus, ZenohOptions, endpoint)
             watch = Watch()
             handles = attach(bus, keys, watch, ROBOT)
-            stack.start("detector", "run", "detector", *net, "--model-dir",
-                        str(s.dir / "models"), "--threads", "1")
-            self._wait_subscribed(bus, stack, keys.frame(self.cameras[0]), "detector", 120.0)
+            # One detector process per core (at most 4), each serving a shard of the
+            # cameras: inference runs on one thread per process, so shards use every core.
+            shards = detector_shards(self.cameras, default_jobs())
+            for i, shard in enumerate(shards):
+                stack.start(f"detector-{i}" if len(shards) > 1 else "detector", "run",
+                            "detector", *net, "--model-dir", str(s.dir / "models"),
+                            "--threads", "1", "--cameras", *shard)
+            for shard in shards:
+                self._wait_subscribed(bus, stack, keys.frame(shard[0]), "detector", 120.0)
             graph_dir = s.dir / "graph"
             graph_dir.mkdir(parents=True, exist_ok=True)
             log_file = graph_dir / "codetect.log"
@@ -733,6 +785,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="install data-collection setting (as relay install)")
     p.add_argument("--train", action="append", default=[], metavar="KEY=VALUE",
                    help="install training setting (as relay install)")
+    p.add_argument("--install-jobs", type=int, default=None,
+                   help="cameras installed at once, each in its own process (default: one "
+                        "per core, at most 4)")
     p.add_argument("--walk-frames", type=int, default=300,
                    help="frames per graph-learning walk in one camera")
     p.add_argument("--graph-wall-s", type=float, default=900.0,
@@ -755,7 +810,7 @@ def main(argv: list[str] | None = None) -> int:
         cycle=tuple(args.cycle or ()), collect=args.collect, train=args.train,
         walk_frames=args.walk_frames, graph_wall_s=args.graph_wall_s,
         traversal_wall_s=args.traversal_wall_s, step_timeout_s=args.step_timeout_s,
-        csv=args.csv, json=args.json, record=args.record)
+        csv=args.csv, json=args.json, record=args.record, install_jobs=args.install_jobs)
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _interrupt)

@@ -137,6 +137,83 @@ class ProgressBar:
         self.stage = None
 
 
+class CameraBar(ProgressBar):
+    """A progress bar whose stages name the camera, in plain lines: several installs run in
+    parallel processes and share one stream, where redrawn ``\r`` lines would garble."""
+
+    def __init__(self, cam: str, stream: TextIO | None = None, interval_s: float = 10.0):
+        super().__init__(stream, interval_s=interval_s)
+        self.tty = False
+        self.cam = cam
+
+    def __call__(self, stage: str, done: int, total: int,
+                 info: dict[str, float] | None = None) -> None:
+        super().__call__(f"{self.cam}: {stage}", done, total, info)
+
+
+def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
+    """One camera's whole install in a worker process: (camera, result, error)."""
+    install_dir, cam, collect, train, scenario = job
+    torch_threads(train.threads)
+    inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
+    try:
+        return cam, inst.camera(cam), ""
+    except InstallError as exc:
+        return cam, None, str(exc)
+
+
+def default_jobs() -> int:
+    """Parallel camera installs by default: one per core, at most 4 (each takes ~1.5 GB)."""
+    import os
+
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def torch_threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,
+                 train: TrainSettings, scenario: str = "default", jobs: int = 1,
+                 say: Callable[[str], None] | None = None,
+                 bar: ProgressBar | None = None) -> dict[str, dict[str, Any] | str]:
+    """The whole install of several simulated cameras, ``jobs`` at a time in worker
+    processes (training uses ``train.threads`` threads each, one by default, so ``jobs`` up
+    to the number of cores divides the wall time). Every camera gets a world of its own, so
+    its result does not depend on ``jobs`` or on the order. Returns, per camera, its result
+    or the error that stopped it; one camera's failure does not stop the others."""
+    say = say or (lambda text: print(text, flush=True))
+    results: dict[str, dict[str, Any] | str] = {}
+    jobs = max(1, min(jobs, len(cams)))
+    work = [(install_dir, cam, collect, train, scenario) for cam in cams]
+    if jobs == 1:
+        for cam in cams:
+            inst = Installer(install_dir, collect, train, bar, say, scenario=scenario)
+            try:
+                results[cam] = inst.camera(cam)
+            except InstallError as exc:
+                inst.bar.end()
+                results[cam] = str(exc)
+        return results
+    import concurrent.futures
+    import multiprocessing
+
+    # spawn, not fork: a forked torch (threads, allocator state) is not safe to use.
+    ctx = multiprocessing.get_context("spawn")
+    say(f"installing {len(cams)} cameras, {jobs} at a time")
+    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx)
+    try:
+        for cam, result, error in pool.map(_install_one, work):
+            results[cam] = result if result is not None else error
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C reached the workers too
+        raise
+    pool.shutdown()
+    return results
+
+
 # -- settings overrides ------------------------------------------------------------------------
 
 T = typing.TypeVar("T")
@@ -414,7 +491,7 @@ class Installer:
         return summary
 
     def _walk_settings(self) -> dict[str, Any]:
-        keys = ("walk_frames", "walk_speed", "turn_rate", "boundary_margin_px",
+        keys = ("walk_frames", "walk_speed", "turn_rate", "boundary_margin_px", "coverage_bias",
                 "settle_frames", "chunk_frames", "seed")
         return {k: getattr(self.collect, k) for k in keys}
 
@@ -1003,8 +1080,10 @@ def build_parser() -> argparse.ArgumentParser:
     cam = sub.add_parser("camera", parents=[common, sim], help="the whole install of one "
                          "simulated camera")
     cam.add_argument("camera", help="camera id")
-    sub.add_parser("all", parents=[common, sim], help="the whole install of every camera of "
-                   "the scenario")
+    every = sub.add_parser("all", parents=[common, sim], help="the whole install of every "
+                           "camera of the scenario")
+    every.add_argument("--jobs", type=int, default=None, help="cameras installed at once, "
+                       "each in its own process (default: one per core, at most 4)")
     spins = sub.add_parser("spins", parents=[common, sim], help="labelled spins and frames "
                            "without the robot (simulator)")
     spins.add_argument("--camera", required=True, help="camera id")
@@ -1085,15 +1164,18 @@ def _run(args: argparse.Namespace, bar: ProgressBar) -> int:
     if args.step == "camera":
         inst.camera(cam)
     elif args.step == "all":
+        jobs = default_jobs() if args.jobs is None else args.jobs
+        if jobs < 1:
+            raise InstallError(f"--jobs must be >= 1, got {jobs}")
         failed = []
-        for c in inst.cameras():  # one camera's failure does not stop the others
-            try:
-                r = inst.camera(c)
-                print(f"{c}: {r['model']} version {r['version']}, {r['install_s']} s")
-            except InstallError as exc:
-                inst.bar.end()
-                print(f"relay install all: camera {c} failed: {exc}", file=sys.stderr)
+        results = install_many(args.dir, inst.cameras(), collect, train, inst.scenario, jobs,
+                               bar=bar)
+        for c, r in results.items():  # one camera's failure does not stop the others
+            if isinstance(r, str):
+                print(f"relay install all: camera {c} failed: {r}", file=sys.stderr)
                 failed.append(c)
+            else:
+                print(f"{c}: {r['model']} version {r['version']}, {r['install_s']} s")
         if failed:
             print(f"relay install all: error: cameras {', '.join(failed)} failed; the others "
                   "are installed", file=sys.stderr)
@@ -1161,4 +1243,5 @@ def _record(args: argparse.Namespace, inst: Installer, bar: ProgressBar) -> int:
     return 0
 
 
-__all__ = ["InstallError", "Installer", "ProgressBar", "main", "record_spin"]
+__all__ = ["CameraBar", "InstallError", "Installer", "ProgressBar", "default_jobs",
+           "install_many", "main", "record_spin"]

@@ -273,6 +273,9 @@ class Goal:
     v: float
     goal_id: str = ""
     stamp_ns: int = 0
+    # A waypoint of a longer drive (a handover point): keep cruise speed up to it instead of
+    # slowing down to stop there, because the planner hands over as the robot passes.
+    through: bool = False
     TAG: ClassVar[str]
 
 

@@ -18,11 +18,16 @@ Three parts, none of which touches the network:
   controller is commanded at any time), and the traversal :class:`~relay.messages.Status`.
 
 Relay rules. The robot's camera is one whose latest detection is seen and fresh (stamp within
-``fresh_s`` of the newest detection stamp); among several, the one with the best route wins.
-Control passes from camera ``c`` to the next camera ``n`` when the robot's detected centre in
-``c`` is within ``handover_radius_px`` of the handover point and ``n`` sees the robot. If ``n``
-has not seen it ``handover_timeout_s`` after the robot reached the handover region (or its
-controller stopped there), the handover failed: that edge is excluded and the relay
+``fresh_s`` of the newest detection stamp); among several, the one with the best route wins,
+but a sighting scoring below ``weak_sighting_ratio`` of the best one is ignored (a false
+detection elsewhere must not pull the route away from the robot), and so is a camera whose
+controller reported ``stuck`` (commands that did not move the detection) while another
+camera sees the robot. Steps before the last are given as waypoints (``Goal.through``): the
+controller keeps its speed through a handover point. Control passes from camera ``c`` to
+the next camera ``n`` when the robot's detected centre in ``c`` is within
+``handover_radius_px`` of the handover point and ``n`` sees the robot. If ``n`` has not seen
+it ``handover_timeout_s`` after the robot reached the handover region (or its controller
+stopped there), the handover failed: that edge is excluded and the relay
 re-plans. It also re-plans when a camera on the remaining route becomes unavailable (gone
 from the graph, marked unavailable, silent for ``camera_silent_s`` while others report, or
 refused by its controller, or whose controller never answers a step within
@@ -32,7 +37,8 @@ no camera sees it within ``locate_timeout_s``. A traversal succeeds when the las
 controller has stopped the robot and, ``settle_s`` later, the detected centre is within
 ``success_radius_px`` of the target (farther: the target is driven to again); it fails as
 ``collision`` (a status from the robot saying so), ``lost``, ``timeout`` (``timeout_s`` from
-the goal) or ``no path``. All times are message stamps, never the wall clock.
+the goal), ``no path`` (its detail names the unavailable cameras and why) or ``stuck``. All
+times are message stamps, never the wall clock.
 """
 
 from __future__ import annotations
@@ -62,7 +68,7 @@ from relay.messages import (
 )
 
 MODES = ("handovers", "time")
-FAILURE_REASONS = ("collision", "lost", "timeout", "no path")
+FAILURE_REASONS = ("collision", "lost", "timeout", "no path", "stuck")
 NS = 1_000_000_000
 TIMES_FORMAT = "robot-relay/traversal-times"
 
@@ -373,6 +379,9 @@ class RelaySettings:
              "off)")
     timeout_s: float = setting(300.0, "fail as timeout this long after the goal (s)")
     max_replans: int = setting(5, "re-plans allowed per traversal before it fails")
+    weak_sighting_ratio: float = setting(
+        0.5, "plan from a camera only if its detection score is at least this fraction of "
+             "the best score of the cameras that see the robot now (0 = any sighting)")
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -383,6 +392,9 @@ class RelaySettings:
         require_finite(self, "settle_s", "ack_timeout_s", at_least=0)
         if self.max_replans < 0:
             raise ValueError(f"max_replans must be >= 0, got {self.max_replans}")
+        if not 0 <= self.weak_sighting_ratio <= 1:
+            raise ValueError(f"weak_sighting_ratio must be in [0, 1], got "
+                             f"{self.weak_sighting_ratio}")
 
 
 @dataclass(frozen=True)
@@ -413,6 +425,7 @@ class _Seen:
     stamp_ns: int
     seen: bool
     center: tuple[float, float] | None
+    score: float = 0.0
 
 
 @dataclass
@@ -438,6 +451,7 @@ class _Traversal:
     replans: int = 0
     failed_edges: set[tuple[str, str]] = field(default_factory=set)
     refused: set[str] = field(default_factory=set)  # cameras whose controller refused
+    distrusted: set[str] = field(default_factory=set)  # its controller made no progress
     history: list[str] = field(default_factory=list)
     compute_s: float = 0.0
     said_waiting: bool = False
@@ -506,7 +520,8 @@ class Relay:
         return out + self._start()
 
     def on_detection(self, det: Detection) -> list[Message]:
-        self.latest[det.cam] = _Seen(det.stamp_ns, det.seen, det.center if det.seen else None)
+        self.latest[det.cam] = _Seen(det.stamp_ns, det.seen, det.center if det.seen else None,
+                                     det.score if det.seen else 0.0)
         self.now_ns = max(self.now_ns, det.stamp_ns)
         t = self.active
         if t is None:
@@ -552,6 +567,11 @@ class Relay:
         detail = status.detail
         if detail.startswith("lost"):
             return self._replan("lost", f"camera {t.commanding} lost the robot")
+        if detail.startswith("stuck"):
+            # Commands did not move the detection: the robot is blocked, or that camera's
+            # sighting is false. Start from another camera that sees it, if there is one.
+            t.distrusted.add(t.commanding)
+            return self._replan("stuck", f"camera {t.commanding}: {detail}")
         if detail.startswith(("unreachable", "bad target")):
             if last:
                 return self._fail("no path", f"the target is not reachable in camera "
@@ -617,6 +637,38 @@ class Relay:
         net = self.network.unavailable if self.network else frozenset()
         return net | self.marked_unavailable | silent | (t.refused if t else set())
 
+    def _start_cameras(self, t: _Traversal, off: frozenset[str]) -> list[str]:
+        """Cameras to plan from: available ones that see the robot now, without the weak
+        sightings when a strong one exists (a false detection elsewhere, often just above
+        the detector's threshold, must not pull the route away from the robot), and without
+        cameras whose controller made no progress, unless nothing else sees it."""
+        assert self.network is not None
+        seeing = [c for c in sorted(self.network.nodes) if c not in off and self.sees(c)]
+        trusted = [c for c in seeing if c not in t.distrusted] or seeing
+        if not trusted:
+            return []
+        best = max(self.latest[c].score for c in trusted)
+        floor = self.settings.weak_sighting_ratio * best
+        return [c for c in trusted if self.latest[c].score >= floor]
+
+    def _unavailable_why(self, t: _Traversal) -> str:
+        """``"; unavailable: 8 (silent), ..."`` for a no-path detail ("" when none is)."""
+        why: dict[str, str] = {}
+        net = self.network.unavailable if self.network else frozenset()
+        for cam in sorted(self.unavailable(t)):
+            if cam in t.refused:
+                why[cam] = "its controller refused"
+            elif cam in net or cam in self.marked_unavailable:
+                why[cam] = "marked unavailable"
+            else:
+                seen = self.latest[cam]
+                why[cam] = f"silent for {(self.now_ns - seen.stamp_ns) / NS:.1f} s"
+        if t.failed_edges:
+            why["handovers"] = "failed " + ", ".join(f"{a}->{b}" for a, b in
+                                                      sorted(t.failed_edges))
+        return ("; unavailable: " + ", ".join(f"{k} ({v})" for k, v in why.items())
+                if why else "")
+
     def _route_problem(self, t: _Traversal) -> str:
         """Why the remaining route cannot be driven any more ("" if it can)."""
         if t.route is None or self.network is None:
@@ -645,7 +697,7 @@ class Relay:
         if t.goal.cam not in self.network.nodes:
             return self._fail("no path", f"the target camera {t.goal.cam} is not in the graph")
         off = self.unavailable(t)
-        candidates = sorted(c for c in self.network.nodes if c not in off and self.sees(c))
+        candidates = self._start_cameras(t, off)
         if not candidates:
             return []  # keep locating; tick() fails as lost after locate_timeout_s
         began = self.timer()
@@ -655,7 +707,8 @@ class Relay:
         t.compute_s += self.timer() - began
         found = [r for r in routes if r]
         if not found:
-            return self._fail("no path", routes[0].reason)  # type: ignore[union-attr]
+            why = routes[0].reason  # type: ignore[union-attr]
+            return self._fail("no path", f"{why}{self._unavailable_why(t)}")
         # Best route; among equals keep the camera already in control (no needless switch).
         best = min(found, key=lambda r: (route_key(r, self.settings.mode),
                                          r.cameras[0] != t.commanding, r.cameras))
@@ -687,7 +740,9 @@ class Relay:
         t.handover_wait_since = t.settle_since = None
         if not t.history or t.history[-1] != step.cam:
             t.history.append(step.cam)
-        return [Goal(self.robot, step.cam, step.u, step.v, t.sub_id, self.now_ns)]
+        through = t.step < len(t.route.cameras) - 1  # a handover point: pass it at speed
+        return [Goal(self.robot, step.cam, step.u, step.v, t.sub_id, self.now_ns,
+                     through=through)]
 
     def _check_handover(self, t: _Traversal) -> list[Message]:
         assert t.route is not None
@@ -734,7 +789,7 @@ class Relay:
         assert t is not None
         t.replans += 1
         if t.replans > self.settings.max_replans:
-            reason = "lost" if trigger == "lost" else "no path"
+            reason = trigger if trigger in ("lost", "stuck") else "no path"
             return self._fail(reason, f"{why} (after {self.settings.max_replans} re-plans)")
         t.route, t.phase, t.locate_since = None, "locating", self.now_ns
         t.last_seen_ns = self.now_ns  # a fresh lost budget for the new route

@@ -135,6 +135,19 @@ def test_guards_slow_down() -> None:
     assert plain.step((470.0, 240.0), 1.2, 0, f).v == pytest.approx(0.2)
 
 
+def test_a_waypoint_is_passed_at_cruise_speed_but_still_reached() -> None:
+    f = open_field()
+    c = HeadingController(ControllerSettings(linear_speed=0.2, slowdown_radius_px=60.0))
+    assert c.step((470.0, 240.0), 0.0, 0, f, through=True).v == pytest.approx(0.2)
+    c.reset()
+    assert c.step((470.0, 240.0), 0.0, 0, f).v == pytest.approx(0.1, rel=0.02)
+    c.reset()
+    at = c.step((498.0, 240.0), 0.0, 0, f, through=True)  # inside the goal radius
+    assert at.status == "reached" and at.v == 0.0
+    c.reset()  # the heading guard still turns it on the spot
+    assert c.step((200.0, 240.0), 1.2, 0, f, through=True).v == 0.0
+
+
 def test_settings_validated_on_load() -> None:
     for bad in ({"kp": -1.0}, {"image_yaw_sign": 0}, {"goal_radius_px": 0.0},
                 {"slowdown_radius_px": 2.0}, {"turn_in_place_rad": 4.0},

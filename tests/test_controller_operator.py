@@ -96,6 +96,18 @@ def test_seen_detection_gives_pd_command_with_detection_stamp(mask_dir):
     assert cmd2.v > 0 and cmd2.seq > cmd.seq and cmd2.stamp_ns == int(1.1 * S)
 
 
+def test_a_through_goal_keeps_cruise_speed_near_the_waypoint(mask_dir):
+    plain, through = make(mask_dir), make(mask_dir)
+    plain.send(K.goal(ROBOT), goal("7", 40, 100))
+    through.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="7", u=40, v=100, goal_id="g1#1.0",
+                                     stamp_ns=5, through=True))
+    near = det("7", 1.0, (40.0, 80.0), heading=math.pi / 2)  # 20 px before the goal
+    [(_, slow)] = plain.send(K.detection("7"), near)
+    [(_, fast)] = through.send(K.detection("7"), near)
+    assert fast.v == pytest.approx(through.operator.settings.linear_speed, rel=0.01)
+    assert slow.v < 0.5 * fast.v
+
+
 def test_potential_field_option(mask_dir):
     h = make(mask_dir, field="potential")
     h.send(K.goal(ROBOT), goal("7", 40, 100))
@@ -121,8 +133,11 @@ def test_lost_by_stamps_stops_and_fails(mask_dir):
     h = make(mask_dir, lost_timeout_s=1.0)
     h.send(K.goal(ROBOT), goal("7", 40, 100))
     h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=math.pi / 2))
-    assert h.send(K.detection("7"), det("7", 1.5)) == []
-    assert h.send(K.detection("7"), det("7", 2.0)) == []  # exactly the timeout: not yet
+    # Every missed frame is answered with a stop (the last command is 0.5 s old: no coasting).
+    for stamp in (1.5, 2.0):  # 2.0: exactly the timeout, not lost yet
+        out = h.send(K.detection("7"), det("7", stamp))
+        assert [(m.v, m.w, m.stamp_ns) for m in of(out, CmdVel)] == [(0.0, 0.0, int(stamp * S))]
+        assert of(out, Status) == []
     out = h.send(K.detection("7"), det("7", 2.1))
     [cmd] = of(out, CmdVel)
     assert (cmd.v, cmd.w, cmd.stamp_ns) == (0.0, 0.0, int(2.1 * S))
@@ -134,9 +149,49 @@ def test_lost_by_stamps_stops_and_fails(mask_dir):
 def test_lost_without_any_seen_detection_counts_from_first_stamp(mask_dir):
     h = make(mask_dir, lost_timeout_s=0.5)
     h.send(K.goal(ROBOT), goal("7", 40, 100))
-    assert h.send(K.detection("7"), det("7", 10.0)) == []
+    assert [(m.v, m.w) for m in of(h.send(K.detection("7"), det("7", 10.0)), CmdVel)] == \
+        [(0.0, 0.0)]  # answered, never driven yet: a stop
     out = h.send(K.detection("7"), det("7", 10.6))
     assert [m.detail for m in of(out, Status)] == ["lost"]
+
+
+def test_a_missed_frame_repeats_the_last_command_then_stops(mask_dir):
+    h = make(mask_dir, coast_s=0.3, lost_timeout_s=1.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    [(_, drive)] = h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=math.pi / 2))
+    assert drive.v > 0
+    for stamp, expected in ((1.1, (drive.v, drive.w)), (1.3, (drive.v, drive.w)),
+                            (1.4, (0.0, 0.0))):
+        [(_, cmd)] = h.send(K.detection("7"), det("7", stamp))
+        assert ((cmd.v, cmd.w), cmd.stamp_ns, cmd.cam) == (expected, int(stamp * S), "7")
+        assert cmd.seq > drive.seq
+    # Seen again: steering resumes and the coasting window restarts from the new command.
+    [(_, again)] = h.send(K.detection("7"), det("7", 1.5, (40.0, 32.0), heading=math.pi / 2))
+    [(_, coast)] = h.send(K.detection("7"), det("7", 1.6))
+    assert again.v > 0 and (coast.v, coast.w) == (again.v, again.w)
+
+
+def test_commands_that_do_not_move_the_detection_end_as_stuck(mask_dir):
+    h = make(mask_dir, stall_s=2.0, stall_px=5.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    for k in range(20):  # a false detection: it never moves, whatever is commanded
+        out = h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 30.0),
+                                            heading=math.remainder(k * 0.7, 2 * math.pi)))
+        assert of(out, Status) == []
+    out = h.send(K.detection("7"), det("7", 3.1, (40.0, 30.0), heading=0.3))
+    [st] = of(out, Status)
+    assert st.state == "failed" and st.detail.startswith("stuck") and st.cam == "7"
+    assert [(c.v, c.w) for c in of(out, CmdVel)] == [(0.0, 0.0)]
+
+
+def test_steady_progress_is_never_stuck(mask_dir):
+    h = make(mask_dir, stall_s=1.0, stall_px=5.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    for k in range(40):  # 2 px per 0.1 s towards the goal: 5 px every 0.25 s
+        out = h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0 + 2 * k),
+                                            heading=math.pi / 2))
+        assert [m.state for m in of(out, Status)] in ([], ["succeeded"])
+        assert "stuck" not in [m.detail[:5] for m in of(out, Status)]
 
 
 def test_lost_by_wall_clock_when_detections_stop(mask_dir):
@@ -267,11 +322,38 @@ def test_plan_with_both_cameras_ours_moves_on(mask_dir):
 def test_heading_from_motion_when_detector_has_none(mask_dir):
     h = make(mask_dir)
     h.send(K.goal(ROBOT), goal("7", 40, 100))
-    assert h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=None)) == []
+    [(_, first)] = h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=None))
+    assert (first.v, first.w) == (0.0, 0.0)  # cannot steer yet, never driven: a stop
     [(_, cmd)] = h.send(K.detection("7"), det("7", 1.1, (40.0, 33.0), heading=None))
     ref = HeadingController(h.operator.settings.controller_settings()).step(
         (40.0, 33.0), math.pi / 2, int(1.1 * S), make_field("geodesic", open_mask(), (40, 100)))
     assert cmd.w == pytest.approx(ref.w)  # heading = direction of motion (down the image)
+
+
+def test_heading_from_motion_overrides_a_detector_that_disagrees(mask_dir):
+    """Driving straight down the image (+v) while the detector says it faces up (-v, a
+    front/back confusion): after the motion window, the controller steers by the motion."""
+    h = make(mask_dir, motion_window_s=0.5, motion_min_px=3.0, motion_override_deg=45.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 110))
+    ref = HeadingController(h.operator.settings.controller_settings())
+    fld = make_field("geodesic", open_mask(), (40, 110))
+    cmds = []
+    for k in range(10):  # the robot really moves +v 2 px per frame
+        truth_heading = math.pi / 2
+        flipped = -math.pi / 2 if k >= 6 else truth_heading  # confused from frame 6 on
+        center = (40.0, 20.0 + 2 * k)
+        [(_, cmd)] = h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, center, flipped))
+        cmds.append(cmd)
+        expected = ref.step(center, truth_heading, int((1.0 + 0.1 * k) * S), fld)
+        assert cmd.w == pytest.approx(expected.w), k  # steered by the true direction
+    assert all(c.v > 0 for c in cmds) and h.operator.heading_overrides == 4
+    # Off: the confused heading is used as it is (turn on the spot).
+    h2 = make(mask_dir, motion_window_s=0.0)
+    h2.send(K.goal(ROBOT), goal("7", 40, 110))
+    for k in range(7):
+        [(_, last)] = h2.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0 + 2 * k),
+                                                    -math.pi / 2 if k >= 6 else math.pi / 2))
+    assert last.v == 0.0 and h2.operator.heading_overrides == 0
 
 
 def test_stale_detection_is_ignored(mask_dir):
@@ -345,3 +427,31 @@ def test_handover_within_a_traversal_sends_no_zero_but_a_stop_goal_does(mask_dir
     h.send(K.detection("7"), det("7", 3.0, (40, 20)))
     zero = of(h.send(K.goal(ROBOT), goal("8", 30, 30, gid="t4#0.0")), CmdVel)
     assert [(c.v, c.w) for c in zero] == [(0.0, 0.0)]
+
+
+def test_robot_width_from_the_sidecar_keeps_the_centre_off_walls_but_not_doorways(tmp_path):
+    mask = np.full((H, W), 255, np.uint8)
+    mask[:, :4] = 0
+    save_mask(tmp_path / "7.png", mask, {"cam": "7", "prompt": [80, 20], "backend": "test",
+                                         "robot_width": [6.0, 0.0]})
+    rooms = np.zeros((H, W), np.uint8)
+    rooms[10:110, 5:70] = 255
+    rooms[10:110, 90:155] = 255
+    rooms[55:61, 70:90] = 255  # a 6 px doorway: a 0.5 * 6 + 3 px margin would close it
+    save_mask(tmp_path / "8.png", rooms, {"cam": "8", "prompt": [20, 20], "backend": "test",
+                                          "robot_width": [6.0, 0.0]})
+    h = make(tmp_path, robot_margin_share=0.5, robot_margin_extra_px=3.0)
+    op = h.operator
+    h.send(K.goal(ROBOT), goal("7", 100, 60))
+    planned = op._planning_mask(op.cams["7"], 100.0, 60.0)
+    assert planned[60, 8] == 0 and planned[60, 12] == 255  # 6 px margin from the wall
+    assert planned[60, 100] == 255  # the goal's surroundings stay
+    # Across the doorway: the eroded mask would cut the goal off, so the stored one is used.
+    h.send(K.goal(ROBOT), goal("8", 120, 60, "g2"))
+    [(_, cmd)] = h.send(K.detection("8"), det("8", 1.0, (30.0, 58.0), heading=0.0))
+    assert cmd.v > 0  # a route exists: the robot drives towards the doorway
+    assert np.array_equal(op._planning_mask(op.cams["8"], 120.0, 60.0), rooms)
+    # Off: the stored mask as it is.
+    off = make(tmp_path, robot_margin_share=0.0)
+    off.send(K.goal(ROBOT), goal("7", 100, 60))
+    assert np.array_equal(off.operator._planning_mask(off.operator.cams["7"], 100.0, 60.0), mask)

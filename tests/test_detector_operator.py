@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 
 import cv2
@@ -279,3 +280,90 @@ def test_over_a_real_router(tmp_path, make_bus):
         runner.request_stop()
         thread.join(10)
     assert not thread.is_alive()
+
+
+class ScriptedOrientation(torch.nn.Module):
+    """An orientation net whose answer is the next heading of a script: the crop's logits
+    peak at it, the mirror crop's at its mirror image, so the detector reports it as is."""
+
+    def __init__(self, headings: list[float], n_bins: int = CFG.n_bins) -> None:
+        super().__init__()
+        self.headings = list(headings)
+        self.n = n_bins
+
+    def _row(self, a: float) -> torch.Tensor:
+        w = 2 * math.pi / self.n
+        k = int((math.remainder(a, 2 * math.pi) + math.pi) // w) % self.n
+        row = torch.zeros(2 * self.n)
+        row[k] = 12.0
+        row[self.n + k] = math.remainder(a - (-math.pi + w * (k + 0.5)), 2 * math.pi) / w
+        return row
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self.headings.pop(0)
+        return torch.stack([self._row(a), self._row(math.pi - a)][:len(x)])
+
+
+def scripted_load(headings: list[float]):
+    def load(path):
+        ck = load_checkpoint(path)
+        ck.model.orientation = ScriptedOrientation(headings)
+        return ck
+    return load
+
+
+def stamped_frame(cam: str, seq: int, stamp_s: float) -> m.Frame:
+    """The same image every time: the robot stands still (no motion cue), only the
+    scripted heading changes."""
+    f = frame(cam, 0)
+    return m.Frame(cam, seq, round(stamp_s * 1e9), f.width, f.height, f.jpeg)
+
+
+TRUTH = [0.5 + 0.05 * k for k in range(12)]  # a slow turn, 10 fps
+FLIPPED = {5, 6, 9}
+
+
+def run_script(tmp_path, heading_track: bool, stamps=None) -> list[float]:
+    install(tmp_path, "7")
+    measured = [h + math.pi * (k in FLIPPED) for k, h in enumerate(TRUTH)]
+    settings = config.load(DetectorOperatorSettings, cameras=("7",), model_dir=str(tmp_path),
+                           heading_track=heading_track)
+    h = OperatorHarness(DetectorOperator(settings, load=scripted_load(measured),
+                                         clock=Clock()))
+    stamps = stamps or [0.1 * k for k in range(len(TRUTH))]
+    out = []
+    for seq, stamp in enumerate(stamps):
+        (_key, det), = h.send(K.frame("7"), stamped_frame("7", seq, stamp))
+        out.append(det.heading)
+    return out
+
+
+def angle_err(a: float, b: float) -> float:
+    return abs(math.remainder(a - b, 2 * math.pi))
+
+
+def test_published_heading_is_the_tracked_one(tmp_path):
+    got = run_script(tmp_path, heading_track=True)
+    assert max(angle_err(g, t) for g, t in zip(got, TRUTH, strict=True)) < 1e-3
+
+
+def test_no_heading_track_publishes_the_raw_per_frame_heading(tmp_path):
+    got = run_script(tmp_path, heading_track=False)
+    errs = [angle_err(g, t) for g, t in zip(got, TRUTH, strict=True)]
+    assert [k for k, e in enumerate(errs) if e > 3] == sorted(FLIPPED)
+    assert all(e < 1e-3 for k, e in enumerate(errs) if k not in FLIPPED)
+
+
+def test_heading_track_restarts_after_the_robot_was_away(tmp_path):
+    # Frame 5 (flipped) comes 5 s after frame 4: a new track, so it is published as is.
+    stamps = [0.1 * k + 5.0 * (k >= 5) for k in range(len(TRUTH))]
+    got = run_script(tmp_path, heading_track=True, stamps=stamps)
+    assert angle_err(got[5], TRUTH[5]) > 3
+    assert angle_err(got[4], TRUTH[4]) < 1e-3
+
+
+def test_heading_track_settings_are_flags_and_validated():
+    s = config.load(DetectorOperatorSettings, max_turn_rate=2.0, heading_track_gap_s=0.5)
+    assert (s.track_settings().max_turn_rate, s.track_settings().max_gap_s) == (2.0, 0.5)
+    with pytest.raises(ValueError, match="max_turn_rate"):
+        config.load(DetectorOperatorSettings, max_turn_rate=-1.0)

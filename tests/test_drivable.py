@@ -272,3 +272,27 @@ def test_missing_or_corrupt_mask_is_an_error(tmp_path: Path) -> None:
     sidecar_path(path).write_text("{not json")
     with pytest.raises(DrivableError, match="sidecar"):
         load_mask(path)
+
+
+def test_robot_width_line_and_row_dependent_erosion():
+    from relay.drivable import RobotWidth, erode_for_robot
+
+    v = np.array([100.0, 200.0, 300.0, 400.0])
+    half = 5.0 + 0.05 * v  # 10 px wide far up the view, 25 px near the bottom
+    centers = np.stack([np.full(4, 320.0), v], 1)
+    boxes = np.stack([320 - half, v - 20, 320 + half, v + 20], 1)
+    width = RobotWidth.fit(np.vstack([centers, [[np.nan, np.nan]]]),
+                           np.vstack([boxes, [[np.nan] * 4]]))  # unlabelled rows skipped
+    assert (width.a, width.b) == pytest.approx((5.0, 0.05))
+    mask = np.zeros((480, 640), np.uint8)
+    mask[:, 100:540] = 255  # a corridor with walls left and right
+    eroded = erode_for_robot(mask, width, extra_px=2.0)
+    for row in (100, 400):
+        cols = np.flatnonzero(eroded[row])
+        margin = width.at(row) + 2.0
+        assert cols[0] - 100 == pytest.approx(margin, abs=1.5)  # wider margin lower down
+        assert 539 - cols[-1] == pytest.approx(margin, abs=1.5)
+    one_row = RobotWidth.fit(centers[:1], boxes[:1])
+    assert (one_row.a, one_row.b) == (pytest.approx(10.0), 0.0)
+    with pytest.raises(DrivableError, match="no labelled boxes"):
+        RobotWidth.fit(np.full((1, 2), np.nan), np.full((1, 4), np.nan))

@@ -83,6 +83,9 @@ class ScriptedSim:
         self.pub(K.status(R), Status(R, self.now_ns, "planning", goal.goal_id))
         self.pub(K.cmd_vel(R), CmdVel(R, 0.0, 0.0, self.now_ns, 1, goal.cam))  # not a move
         self.tick(premove_ticks)
+        # The first step's controller: its field is built, it drives on the next detection.
+        self.pub(K.status(R), Status(R, self.now_ns, "driving", goal.goal_id + "#1.0",
+                                     goal.cam))
         first_move = self.now_ns
         self.pub(K.cmd_vel(R), CmdVel(R, 0.3, 0.0, self.now_ns, 2, goal.cam))
         for _ in range(collisions):
@@ -129,8 +132,10 @@ def test_traversal_time_counts_from_the_first_move_and_scores_on_truth(two_rooms
     assert rec.state == "succeeded" and rec.collisions == 0
     assert rec.traversal_s == pytest.approx(5.0)  # 50 ticks of 100 ms, planning excluded
     assert rec.final_error_px == pytest.approx(3.0)
-    # Clock reads 10 ms apart: goal sent, the zero command (not a move), the first move.
-    assert rec.premove_s == pytest.approx(0.02)
+    # Clock reads 10 ms apart: goal sent, the planner's status, the zero command (not a
+    # move), the controller driving (route and field done), the first move.
+    assert rec.premove_s == pytest.approx(0.03)
+    assert rec.first_move_s == pytest.approx(0.04)
     assert rec.handovers == 1 and rec.succeeded()
     goal = sim.goals[-1]
     assert (goal.cam, goal.u, goal.v) == (b, 300.0, 200.0)
@@ -243,3 +248,12 @@ def test_the_simulator_places_the_robot_for_the_scorer(two_rooms):
                 SimPlace(R, -50.0, 1.5, 0.0)):  # another robot, not finite, off the floor
         harness.send(key, bad)  # refused (counted as a handler error), nothing moves
         assert node.world.robot_pose() == pytest.approx(before)
+
+
+def test_detector_shards_deal_every_camera_once():
+    from relay.experiment_run import detector_shards
+
+    assert detector_shards(["3", "4", "5", "6", "7", "8"], 2) == [["3", "5", "7"],
+                                                                  ["4", "6", "8"]]
+    assert detector_shards(["a", "b"], 4) == [["a"], ["b"]]
+    assert detector_shards(["a", "b", "c"], 0) == [["a", "b", "c"]]

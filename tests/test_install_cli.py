@@ -149,12 +149,44 @@ def test_install_all_installs_every_camera_of_the_scenario(capsys, tmp_path, mon
     smaller = ["--collect", "n_spins=2", "--collect", "spin_turns=0.3", "--collect",
                "n_negatives=10", "--collect", "walk_frames=200", "--collect", "chunk_frames=200",
                "--train", "max_steps=10", "--train", "batch=8", "--train", "eval_every=10"]
+    # --jobs 1: the truth-driven walk double lives in this process, not in workers.
     code, out, err = relay_install(capsys, "all", "--scenario", "two_rooms", "--dir",
-                                   str(tmp_path), *smaller)
+                                   str(tmp_path), "--jobs", "1", *smaller)
     assert code == 0, err
     for cam in world.camera_ids:
         assert load_checkpoint(tmp_path / "models" / f"{cam}.pt").camera_id == cam
         assert f"camera {cam}: installed" in out
+
+
+def test_parallel_installs_run_in_worker_processes_and_report_per_camera(tmp_path):
+    """Two cameras at once: each worker collects and trains its camera; what stops one (a
+    tiny position detector that follows too little of its walk to label headings) comes
+    back naming that camera, and whatever it collected stays on disk for a re-run."""
+    from relay.detector.collect import CollectSettings
+    from relay.detector.train import TrainSettings
+
+    def tiny(flag):
+        return [TINY[i + 1] for i in range(0, len(TINY), 2) if TINY[i] == flag]
+
+    collect = install.apply_overrides(CollectSettings(), tiny("--collect"), "--collect")
+    train = install.apply_overrides(TrainSettings(), tiny("--train"), "--train")
+    results = install.install_many(tmp_path, ["7", "8"], collect, train, "default", jobs=2,
+                                   say=lambda _text: None)
+    assert list(results) == ["7", "8"]
+    for cam, result in results.items():
+        root = tmp_path / "data" / cam
+        assert (root / "position.pt").is_file() and chunks(root, "walk")
+        if isinstance(result, str):
+            assert result.startswith(f"camera {cam}: orientation:"), result
+        else:
+            assert load_checkpoint(result["model"]).camera_id == cam
+
+
+def test_install_all_refuses_bad_jobs(capsys, tmp_path):
+    code, _out, err = relay_install(capsys, "all", "--dir", str(tmp_path), "--jobs", "0")
+    assert code == 2 and "--jobs must be >= 1" in err
+    code, _out, err = relay_install(capsys, "all", "--dir", str(tmp_path), "--jobs", "x")
+    assert code == 2 and "--jobs" in err
 
 
 def test_ctrl_c_stops_a_collection_cleanly_and_the_rerun_continues(children, tmp_path,

@@ -115,7 +115,7 @@ def test_goal_before_graph_waits_then_plans_from_the_camera_that_sees_the_robot(
     assert [(s.u, s.v, s.next_cam) for s in plan.steps] == [
         (100.0, 50.0, "5"), (60.0, 10.0, "4"), (30.0, 40.0, None)]
     [goal] = of(out, Goal)
-    assert (goal.cam, goal.u, goal.v) == ("7", 100.0, 50.0)
+    assert (goal.cam, goal.u, goal.v, goal.through) == ("7", 100.0, 50.0, True)
     assert goal.goal_id.startswith("g1#")
     assert [k for k, m in out if isinstance(m, Goal)] == [K.goal(R)]  # to the controllers
     assert statuses(out) == [("driving", "7", 0)]
@@ -141,6 +141,7 @@ def test_hand_over_only_within_the_radius_and_when_the_next_camera_sees():
     out = see(h, 4.5, c5=(58.0, 12.0), c4=(90.0, 90.0))
     [goal] = of(out, Goal)
     assert (goal.cam, goal.u, goal.v, goal.goal_id) == ("4", 30.0, 40.0, "g1#1.2")
+    assert not goal.through  # the target itself: slow down and stop there
     assert statuses(out) == [("handover", "4", 2)]
 
 
@@ -195,6 +196,13 @@ def test_a_camera_whose_detections_stop_is_unavailable():
     out = h.send(K.detection("7"), det("7", 4.1, (61.0, 50.0)))
     [plan] = of(out, Plan)
     assert plan.cameras == ("7", "8", "4")
+    # 8 falls silent too: no route is left, and the failure says which camera is missing.
+    for t in (4.5, 5.5, 6.5):
+        h.send(K.detection("4"), det("4", t))
+        out = h.send(K.detection("7"), det("7", t, (61.0, 50.0)))
+    [final] = [m for m in of(out, Status) if m.state == "failed"]
+    assert failure_reason(final) == "no path"
+    assert "unavailable: 5 (silent for 4.5 s), 8 (silent for 3.0 s)" in final.detail
 
 
 def test_failed_handover_times_out_and_replans_around_the_edge():
@@ -213,6 +221,7 @@ def test_failed_handover_times_out_and_replans_around_the_edge():
     out = see(h, 7.2, c7=(21.0, 50.0))
     [final] = [m for m in of(out, Status) if m.state == "failed"]
     assert failure_reason(final) == "no path"
+    assert final.detail.endswith("unavailable: 8 (silent for 2.2 s), handovers (failed 7->5)")
     assert ("", "g1#stop") in [(g.cam, g.goal_id) for g in of(out, Goal)]  # stops them all
     [zero] = of(out, CmdVel)
     assert (zero.v, zero.w) == (0.0, 0.0)
@@ -386,3 +395,53 @@ def test_a_step_no_controller_answers_is_refused_and_replanned():
     [plan] = of(out, Plan)
     assert plan.cameras == ("7", "8", "4")
     assert "no controller answered the step in camera 5" in of(out, Status)[0].detail
+
+
+def scored(cam, t, center, score):
+    u, v = center
+    return Detection(cam=cam, seq=int(t * 10), stamp_ns=int(t * S), seen=True,
+                     bbox=(u - 5, v - 5, u + 5, v + 5), center=center, heading=0.0,
+                     score=score)
+
+
+def test_a_weak_sighting_elsewhere_does_not_pull_the_route_away():
+    h = make()
+    h.send(K.graph_update(), GraphUpdate(graph()))
+    for cam in ("4", "8"):
+        h.send(K.detection(cam), det(cam, 1.0))
+    h.send(K.detection("7"), scored("7", 1.0, (50.0, 50.0), 0.9))
+    h.send(K.detection("5"), scored("5", 1.0, (70.0, 20.0), 0.1))  # false, just above 0
+    out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=S))
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("7", "5", "4")  # from 5 it would be one handover, but 5 is weak
+    # Both strong (an overlap): the fewest handovers win again.
+    h2 = make(weak_sighting_ratio=0.5)
+    h2.send(K.graph_update(), GraphUpdate(graph()))
+    for cam in ("4", "8"):
+        h2.send(K.detection(cam), det(cam, 1.0))
+    h2.send(K.detection("7"), scored("7", 1.0, (50.0, 50.0), 0.9))
+    h2.send(K.detection("5"), scored("5", 1.0, (70.0, 20.0), 0.6))
+    [plan2] = of(h2.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=S)), Plan)
+    assert plan2.cameras == ("5", "4")
+
+
+def test_a_stuck_camera_is_not_planned_from_while_another_sees_the_robot():
+    h = make()
+    start(h)  # 7 -> 5 -> 4, driven by 7
+    see(h, 2.0, c7=(50.0, 50.0), c8=(40.0, 40.0))
+    out = controller_says(h, "failed", 2.1, "stuck: no progress towards the target in 7 for "
+                                            "8 s (50 px to go)")
+    [plan] = of(out, Plan)
+    assert plan.cameras == ("8", "4")  # 7's sighting led nowhere: start from 8
+    assert "re-planning (stuck)" in of(out, Status)[0].detail
+    # Only the stuck camera sees it: it is tried again (the robot may be blocked) ...
+    h2 = make(max_replans=1)
+    start(h2)
+    see(h2, 2.0, c7=(50.0, 50.0))
+    [plan] = of(controller_says(h2, "failed", 2.1, "stuck: no progress"), Plan)
+    assert plan.cameras[0] == "7"
+    see(h2, 2.5, c7=(50.0, 50.0))
+    # ... until the re-plans run out: the traversal fails as stuck.
+    out = controller_says(h2, "failed", 3.0, "stuck: no progress")
+    [final] = [m for m in of(out, Status) if m.state == "failed"]
+    assert failure_reason(final) == "stuck"

@@ -62,6 +62,10 @@ class CollectSettings:
     turn_rate: float = 1.5  # rad/s when turning at the boundary
     boundary_margin_px: int = 12  # drivable mask eroded by this much -> walk boundary
     settle_frames: int = 4  # frames after a turn before motion counts as straight
+    # Share of boundary turns aimed at the least visited part of the walk region (the rest
+    # random): a purely random walk keeps to some parts of a view and leaves the robot
+    # unseen (unlabelled) elsewhere, e.g. far up the image. 0 = the paper's random turns.
+    coverage_bias: float = 0.7
     chunk_frames: int = 200  # walk frames per chunk file
     seed: int = 0
 
@@ -309,6 +313,9 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
     return m & (view > 0)
 
 
+COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
+
+
 class _Walker:
     """Image-space random walk state machine on detected centres only."""
 
@@ -320,6 +327,67 @@ class _Walker:
         self.grace = 0  # frames after a turn during which leaving the boundary is tolerated
         self.unseen = 0
         self.straight_for = 0
+        # Visits per cell of a COVERAGE_CELLS x COVERAGE_CELLS grid over the region's box.
+        vv, uu = np.nonzero(boundary)
+        self.box = (uu.min(), vv.min(), uu.max() + 1, vv.max() + 1) if len(uu) else None
+        self.visits = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS), np.int64)
+        self.cell_free = np.zeros_like(self.visits, bool)
+        self.cell_centre = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS, 2))
+        if self.box is not None:
+            rows, cols = self._cell(uu, vv)
+            for r in range(COVERAGE_CELLS):
+                for c in range(COVERAGE_CELLS):
+                    sel = (rows == r) & (cols == c)
+                    if np.any(sel):
+                        self.cell_free[r, c] = True
+                        self.cell_centre[r, c] = uu[sel].mean(), vv[sel].mean()
+        self.track: list[tuple[float, float]] = []  # centres while driving straight
+        # How a turn shows in the image: +1 or -1 per observed turn (image direction change
+        # over commanded angle), summed; a camera looking down gives -1, a mirrored one +1.
+        self.yaw_votes = 0
+        self.before_turn: tuple[float, float] | None = None  # (image direction, angle)
+
+    def _cell(self, u: Any, v: Any) -> tuple[Any, Any]:
+        assert self.box is not None
+        u0, v0, u1, v1 = self.box
+        col = np.clip(((np.asarray(u) - u0) * COVERAGE_CELLS // (u1 - u0)).astype(int), 0,
+                      COVERAGE_CELLS - 1)
+        row = np.clip(((np.asarray(v) - v0) * COVERAGE_CELLS // (v1 - v0)).astype(int), 0,
+                      COVERAGE_CELLS - 1)
+        return row, col
+
+    def _direction(self) -> float | None:
+        """Image direction (rad) the centre moved in while driving straight lately."""
+        if len(self.track) < 3:
+            return None
+        du, dv = self.track[-1][0] - self.track[0][0], self.track[-1][1] - self.track[0][1]
+        return math.atan2(dv, du) if math.hypot(du, dv) >= 3.0 else None
+
+    def _learn_yaw_sign(self) -> None:
+        """After a turn, compare the image direction change with the commanded angle."""
+        now = self._direction()
+        if self.before_turn is None or now is None:
+            return
+        before, angle = self.before_turn
+        self.before_turn = None
+        change = math.remainder(now - before, 2 * math.pi)
+        if 0.5 < abs(angle) < 2.6 and abs(change) > 0.3:  # near 180 deg the sign is unclear
+            self.yaw_votes += 1 if (change > 0) == (angle > 0) else -1
+
+    def _aimed_turn(self, center: tuple[float, float]) -> float | None:
+        """Robot turn (rad) towards the least visited part of the region, from the direction
+        the centre moved in lately; None when that direction, or how turns show in the
+        image, is not known yet."""
+        now = self._direction()
+        if self.box is None or now is None or self.yaw_votes == 0 or not self.cell_free.any():
+            return None
+        weight = np.where(self.cell_free, 1.0 / (1.0 + self.visits), 0.0)
+        k = int(self.rng.choice(weight.size, p=(weight / weight.sum()).ravel()))
+        tu, tv = self.cell_centre.reshape(-1, 2)[k]
+        want = math.atan2(tv - center[1], tu - center[0])
+        delta = math.remainder(want - now, 2 * math.pi)
+        sign = 1.0 if self.yaw_votes > 0 else -1.0  # image change = sign * robot angle
+        return sign * delta + float(self.rng.uniform(-0.3, 0.3))  # noise: still random
 
     def inside(self, c: tuple[float, float]) -> bool:
         h, w = self.b.shape
@@ -336,6 +404,9 @@ class _Walker:
     def command(self, seen: bool, center: tuple[float, float] | None) -> tuple[float, float]:
         """(v, w) for the next frame interval given this frame's detection."""
         self.unseen = 0 if seen else self.unseen + 1
+        if seen and center is not None and self.box is not None:
+            row, col = self._cell(center[0], center[1])
+            self.visits[int(row), int(col)] += 1
         if self.turn_left > 0:
             self.turn_left -= 1
             return 0.0, self.turn_w
@@ -344,14 +415,27 @@ class _Walker:
         lost = not seen and self.unseen >= 3
         out = seen and center is not None and not self.inside(center)
         if (lost or out) and self.grace == 0:
-            if lost:  # it drove out of sight: turn round and come back the way it went
-                angle = math.pi + self.rng.uniform(-0.3, 0.3)
+            aimed = None
+            if not lost and center is not None and self.rng.random() < self.s.coverage_bias:
+                aimed = self._aimed_turn(center)
+            if aimed is not None:
+                angle = aimed
+            elif lost:  # it drove out of sight: turn round and come back the way it went
+                angle = (math.pi + self.rng.uniform(-0.3, 0.3)) * self.rng.choice([-1, 1])
             else:  # a random turn, biased to turn away (90..270 deg) so the walk goes on
-                angle = self.rng.uniform(math.pi / 2, 3 * math.pi / 2)
-            self._start_turn(float(angle * self.rng.choice([-1, 1])))
+                angle = self.rng.uniform(math.pi / 2, 3 * math.pi / 2) * self.rng.choice([-1, 1])
+            direction = self._direction()
+            self.before_turn = None if direction is None else (direction, float(angle))
+            self.track.clear()
+            self._start_turn(float(angle))
             self.turn_left -= 1
             return 0.0, self.turn_w
         self.straight_for += 1
+        if seen and center is not None and self.straight_for > self.s.settle_frames:
+            self.track.append(center)
+            del self.track[:-10]  # the last second of straight driving
+            if len(self.track) == 3:
+                self._learn_yaw_sign()
         return self.s.walk_speed, 0.0
 
 

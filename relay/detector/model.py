@@ -309,6 +309,20 @@ class DetectorOutput:
     extra: dict[str, float] = field(default_factory=dict, compare=False)
 
 
+@dataclass(frozen=True)
+class HeadingEstimate:
+    heading: float  # rad, the estimator's answer
+    crop: float  # rad, from the crop alone
+    mirror: float  # rad, from its mirror image (mapped back)
+    opposite_mass: float  # probability of the direction opposite ``heading`` (+- 45 deg)
+
+
+def opposite_mass(probs: np.ndarray, heading: float) -> float:
+    """Probability mass of the bins within a quarter turn (+- 45 deg) of heading + pi."""
+    d = np.remainder(bin_centres(len(probs)) - heading, 2 * math.pi) - math.pi
+    return float(probs[np.abs(d) <= math.pi / 4].sum())
+
+
 class Detector:
     """One camera's detector: BGR frame -> :class:`DetectorOutput` in full-res pixels."""
 
@@ -348,26 +362,48 @@ class Detector:
                           cv_ + r[5] * side)
         bbox = (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
         heading = None
+        extra: dict[str, float] = {}
         if with_heading:
             ou, ov, oside = crop_window(bbox, cfg.orient_margin, cfg.crop_pad)
             bg = self.model.background_image()
             ocrop = orientation_crop(frame, bg if bg.any() else None, ou, ov, oside, cfg)
-            heading = self._heading(ocrop)
+            est = self.heading_estimate(ocrop)
+            heading = est.heading
+            extra = {"opposite_mass": est.opposite_mass, "heading_crop": est.crop,
+                     "heading_mirror": est.mirror}
         return DetectorOutput(True, tuple(float(b) for b in bbox),
                               (float(center[0]), float(center[1])), heading,
-                              float(min(max(score, 0.0), 1.0)), {"peak": peak, "obj": obj})
+                              float(min(max(score, 0.0), 1.0)),
+                              {"peak": peak, "obj": obj, **extra})
+
+    @torch.inference_mode()
+    def heading_estimate(self, crop: np.ndarray) -> HeadingEstimate:
+        """Heading (rad) of an orientation crop; with ``orient_mirror`` the mean direction of
+        the crop's estimate and its mirror image's (mirroring maps heading a to pi - a).
+
+        Also the probability the estimator gives the direction opposite that heading (its
+        bin distribution, averaged over crop and mirror, within a quarter turn of the
+        opposite): a heading track needs it to tell a front/back confusion from a
+        confident answer.
+        """
+        cfg = self.cfg
+        n = cfg.n_bins
+        if not cfg.orient_mirror:
+            out = self.model.orientation(to_tensor(crop)[None])
+            a = float(decode_heading(out, n)[0])
+            probs = torch.softmax(out[0, :n], 0).numpy()
+            return HeadingEstimate(a, a, a, opposite_mass(probs, a))
+        out = self.model.orientation(to_tensor(np.stack([crop, crop[:, ::-1]])))
+        a, b = decode_heading(out, n).tolist()
+        b = math.pi - b
+        p = torch.softmax(out[:, :n], 1).numpy()
+        # Mirror bin k holds heading pi - centre_k, the centre of bin n/2 - 1 - k (n even).
+        probs = (p[0] + p[1][(n // 2 - 1 - np.arange(n)) % n]) / 2 if n % 2 == 0 else p[0]
+        h = math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))
+        return HeadingEstimate(h, a, b, opposite_mass(probs, h))
 
     def _heading(self, crop: np.ndarray) -> float:
-        """Heading (rad) of an orientation crop; with ``orient_mirror`` the mean direction of
-        the crop's estimate and its mirror image's (mirroring maps heading a to pi - a)."""
-        cfg = self.cfg
-        if not cfg.orient_mirror:
-            x = to_tensor(crop)[None]
-            return float(decode_heading(self.model.orientation(x), cfg.n_bins)[0])
-        x = to_tensor(np.stack([crop, crop[:, ::-1]]))
-        a, b = decode_heading(self.model.orientation(x), cfg.n_bins).tolist()
-        b = math.pi - b
-        return math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))
+        return self.heading_estimate(crop).heading
 
     def detection(self, frame: np.ndarray, cam: str, seq: int, stamp_ns: int) -> Any:
         """:class:`relay.messages.Detection` for one frame (seen or not), stamped as given."""

@@ -90,6 +90,12 @@ class TrainSettings:
     threads: int = 1
     orient_rotate_deg: float = 45.0  # orientation crops turned by up to this (deg)
     paste_frames: int = 300  # synthetic position frames: spin robots pasted elsewhere
+    # Orientation crops squashed vertically by up to exp(+-orient_squash) (label squashed
+    # alike) and shown at up to 1/orient_blur of their resolution: the walk covers part of
+    # the view only, and elsewhere the robot is seen at another angle (foreshortening) and
+    # size (far robots are a few dozen px, upsampled into the crop). 0 / 1: off.
+    orient_squash: float = 0.0
+    orient_blur: float = 1.0
 
 
 def print_progress(stage: str, step: int, total: int, info: dict[str, float]) -> None:
@@ -728,13 +734,15 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
 
 def _orient_batch(data: OrientData, idx: np.ndarray, cfg: DetectorConfig,
                   rng: np.random.Generator, augment: bool, context: np.ndarray | None = None,
-                  rotate: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                  rotate: float = 0.0, squash: float = 0.0,
+                  blur: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Orientation crops (jittered in place, scale and mirror when augmenting) and labels.
 
     With ``context`` (from :func:`_orient_context`) crops are resampled from the cached
     larger crops, and also turned by up to ``rotate`` rad with the label turned alike: a
     walk labels only as many distinct headings as it has straight runs, and small turns of
-    the (background-free) crop fill the gaps between them.
+    the (background-free) crop fill the gaps between them. ``squash`` and ``blur``: see
+    :class:`TrainSettings` (``orient_squash``, ``orient_blur``).
     """
     n = cfg.crop
     imgs = np.empty((len(idx), n, n, 3), np.uint8)
@@ -742,26 +750,33 @@ def _orient_batch(data: OrientData, idx: np.ndarray, cfg: DetectorConfig,
     for b, i in enumerate(idx):
         a = data.heading[i]
         du = dv = rot = 0.0
-        zoom = 1.0
+        zoom = sq = 1.0
         if augment:
             du, dv = rng.normal(0, 0.04, 2)
             zoom = math.exp(rng.normal(0, 0.06))
             if context is not None:
                 rot = rng.uniform(-rotate, rotate)
+                if squash > 0:
+                    sq = math.exp(rng.uniform(-squash, squash))
         if context is not None:
             m = context.shape[1]
             # Output px p shows context px q = mc + shift + zoom * R(-rot) (p - nc): the
             # content turns by +rot, and so does its heading (u right, v down).
             cr, sr = zoom * math.cos(rot), zoom * math.sin(rot)
-            lin = np.array([[cr, sr], [-sr, cr]])
+            # Then squashed: output v = sq * turned v, so the heading's dv scales by sq.
+            lin = np.array([[cr, sr / sq], [-sr, cr / sq]])
             t = np.array([du * n, dv * n]) + (m / 2 - 0.5) - lin @ np.full(2, n / 2 - 0.5)
             crop = cv2.warpAffine(context[i], np.c_[lin, t], (n, n), flags=cv2.INTER_LINEAR |
                                   cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-            a += rot
+            a = math.atan2(sq * math.sin(a + rot), math.cos(a + rot))
         else:
             cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
             crop = orientation_crop(data.frames[i], data.background, cu + du * side,
                                     cv_ + dv * side, side * zoom, cfg)
+        if augment and blur > 1 and rng.random() < 0.5:
+            low = max(4, round(n / rng.uniform(1.0, blur)))
+            crop = cv2.resize(cv2.resize(crop, (low, low), interpolation=cv2.INTER_AREA),
+                              (n, n), interpolation=cv2.INTER_LINEAR)
         if augment and rng.random() < 0.5:
             crop = crop[:, ::-1]  # mirror: (du, dv) -> (-du, dv)
             a = math.pi - a
@@ -799,7 +814,8 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
 
     def step_fn(_step: int) -> torch.Tensor:
         x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
-                             math.radians(s.orient_rotate_deg))
+                             math.radians(s.orient_rotate_deg), s.orient_squash,
+                             s.orient_blur)
         return _orient_loss(model.orientation(x), a, cfg.n_bins)
 
     def eval_fn() -> dict[str, float]:

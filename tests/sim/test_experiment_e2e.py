@@ -110,5 +110,6 @@ def test_experiment_end_to_end_on_the_learned_system(installed, tmp_path):
     assert all(h > 0 for h in body["human_s"])
     # Every process the experiment started has exited.
     pids = json.loads((work / "logs" / "pids.json").read_text())
-    assert set(pids) >= {"router", "detector", "graph", "sim", "controller", "planner"}
+    assert set(pids) >= {"router", "graph", "sim", "controller", "planner"}
+    assert any(name.startswith("detector") for name in pids)  # one, or a shard per core
     assert not [name for name, pid in pids.items() if alive(pid)]

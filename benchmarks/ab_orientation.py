@@ -1,0 +1,88 @@
+"""A/B of orientation training settings on the same install data and the same test frames.
+
+Usage (after ``eval_detector.py --cameras 5 8 --out DIR`` has installed the cameras)::
+
+    .venv/bin/python benchmarks/ab_orientation.py --out DIR --cameras 5 8 \\
+        --b orient_squash=0.35 orient_blur=2.0
+
+Per camera: the orientation estimator of DIR/cam_<C>.pt is trained again from scratch on
+that install's walk (DIR/cam_<C>/), once with the default TrainSettings (A) and once with
+the overrides (B), same seed and CPU budget, position networks untouched; both are scored
+by eval_detector's evaluation on the same held-out trajectories (per-frame heading h_,
+tracked t_; val: the training's best held-out score, median + 0.2 p95 deg on walk runs;
+steps: training steps done). Training is not bit-reproducible (its budget is CPU time),
+so a difference of a degree or two is noise; rerun with another --seed to see its size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from eval_detector import evaluate
+
+from edge.sim.scenario import SCENARIO_DIR, load_scenario
+from edge.sim.world import World
+from relay.detector.model import Detector, load_checkpoint
+from relay.detector.train import TrainSettings, orient_data, train_orientation
+
+
+def overrides(items: list[str]) -> dict[str, float]:
+    names = {f.name: f.type for f in dataclasses.fields(TrainSettings)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise SystemExit(f"--b: expected NAME=VALUE with a TrainSettings name, got {item!r}")
+        out[key] = float(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, required=True, help="eval_detector's --out dir")
+    ap.add_argument("--cameras", nargs="+", required=True)
+    ap.add_argument("--scenario", default="default")
+    ap.add_argument("--b", nargs="+", required=True, metavar="NAME=VALUE",
+                    help="TrainSettings overrides of variant B")
+    ap.add_argument("--seed", type=int, default=0, help="training seed (both variants)")
+    ap.add_argument("--eval-seeds", type=int, nargs="+", default=[7, 11])
+    ap.add_argument("--n-eval", type=int, default=400)
+    a = ap.parse_args(argv)
+    path = Path(a.scenario)
+    sc = load_scenario(path if path.exists() else SCENARIO_DIR / f"{a.scenario}.json5")
+    base = TrainSettings(seed=a.seed)
+    variants = {"A": base, "B": dataclasses.replace(base, **overrides(a.b))}
+    print(f"B: {a.b}")
+    print(f"{'cam':>4} {'var':>3} {'seed':>4} {'h_med':>6} {'h_p95':>6} {'t_med':>6} "
+          f"{'t_p95':>6} {'val':>6} {'steps':>5}")
+    for cam in a.cameras:
+        ck = load_checkpoint(a.out / f"cam_{cam}.pt")
+        data = orient_data(a.out / f"cam_{cam}", base.val_fraction,
+                           ck.model.background_image())
+        for name, settings in variants.items():
+            model = copy.deepcopy(ck.model)
+            torch.manual_seed(a.seed)  # a fresh estimator, the same for both variants
+            model.orientation = type(model.orientation)(model.cfg, 2 * model.cfg.n_bins)
+            torch.set_num_threads(1)
+            m = train_orientation(model, data, settings, cb=lambda *_: None)
+            det = Detector(model.eval(), cam)
+            for seed in a.eval_seeds:
+                r = evaluate(det, World(sc, seed=sc.seed + 1000), cam, a.n_eval, 0, seed)
+                print(f"{cam:>4} {name:>3} {seed:4d} {r['h_med']:6.1f} {r['h_p95']:6.1f} "
+                      f"{r['t_med']:6.1f} {r['t_p95']:6.1f} "
+                      f"{m['orientation_best_val_score']:6.1f} "
+                      f"{m['orientation_steps']:5d}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
