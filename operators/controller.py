@@ -528,7 +528,9 @@ class Controller:
         """Fail as stuck when commanding has not brought the robot ``stall_px`` closer for
         ``stall_s``: a blocked robot, or a false detection that no command moves."""
         s = self.settings
-        if t.progress_stamp is None or distance_px < t.best_distance - s.stall_px:
+        # Near the goal the robot slows down: less progress is expected there.
+        needed = min(s.stall_px, max(1.0, 0.25 * (distance_px - s.goal_radius_px)))
+        if t.progress_stamp is None or distance_px < t.best_distance - needed:
             t.best_distance, t.progress_stamp = distance_px, stamp_ns
             return []
         if s.stall_s > 0 and stamp_ns - t.progress_stamp > round(s.stall_s * 1e9):
