@@ -169,6 +169,10 @@ class Planner:
         ctx.every(self.settings.graph_retry_s, self.fetch_graph)
         ctx.every(self.settings.check_period_s, self.check)
 
+    def on_start(self):
+        """Ask for the graph at once: the first goal need not wait for the retry timer."""
+        return self.fetch_graph()
+
     # --- the graph --------------------------------------------------------------------------
     def fetch_graph(self):
         """Ask the graph service until it answers; after that, updates keep the graph."""
