@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
+from test_detector_train import _dot_frames
 
 from relay.detector.labels import wrap_angle
 from relay.detector.model import DetectorConfig
@@ -13,18 +13,8 @@ from relay.detector.train import OrientData, _orient_batch, _orient_context
 
 
 def dot_frames(n: int, rng: np.random.Generator) -> OrientData:
-    """A white disc with an orange dot towards the heading, on grey."""
-    frames, boxes, heading = [], [], []
-    for _ in range(n):
-        f = np.full((96, 96, 3), 90, np.uint8)
-        a = rng.uniform(-math.pi, math.pi)
-        cv2.circle(f, (48, 48), 14, (235, 235, 235), -1)
-        cv2.circle(f, (round(48 + 9 * math.cos(a)), round(48 + 9 * math.sin(a))), 4,
-                   (30, 70, 230), -1)
-        frames.append(f)
-        boxes.append((33.5, 33.5, 62.5, 62.5))
-        heading.append(a)
-    return OrientData(frames, np.array(boxes), np.array(heading), np.zeros(n, bool))
+    """A white disc with an orange dot towards the heading, on grey (the training tests')."""
+    return _dot_frames(n, rng)
 
 
 def dot_directions(x) -> list[float]:

@@ -147,7 +147,7 @@ def test_interrupted_install_keeps_its_data_and_the_rerun_reuses_completed_steps
 def test_install_all_installs_every_camera_of_the_scenario(capsys, tmp_path, monkeypatch):
     world = walk_on_truth(monkeypatch, "two_rooms")
     smaller = ["--collect", "n_spins=2", "--collect", "spin_turns=0.3", "--collect",
-               "n_negatives=10", "--collect", "walk_frames=200", "--collect", "chunk_frames=200",
+               "n_negatives=10", "--collect", "walk_frames=300", "--collect", "chunk_frames=300",
                "--train", "max_steps=10", "--train", "batch=8", "--train", "eval_every=10"]
     # --jobs 1: the truth-driven walk double lives in this process, not in workers.
     code, out, err = relay_install(capsys, "all", "--scenario", "two_rooms", "--dir",
@@ -191,24 +191,26 @@ def test_install_all_refuses_bad_jobs(capsys, tmp_path):
 
 def test_ctrl_c_stops_a_collection_cleanly_and_the_rerun_continues(children, tmp_path,
                                                                     capsys):
-    args = ["spins", "--camera", "7", "--dir", str(tmp_path), "--collect", "n_spins=4",
+    # Ten spins: seconds of collection left after the first, so the interrupt lands in the
+    # middle even on a loaded machine.
+    args = ["spins", "--camera", "7", "--dir", str(tmp_path), "--collect", "n_spins=10",
             "--collect", "spin_turns=1.0", "--collect", "n_negatives=10"]
     proc = children.relay("install", *args)
-    assert children.wait_for(proc, "] 1/4", timeout=60)  # the first spin is on disk
+    assert children.wait_for(proc, "] 1/10", timeout=60)  # the first spin is on disk
     proc.send_signal(signal.SIGINT)
     text = children.output(proc)
     assert proc.returncode == 130, text
     assert "relay install: interrupted;" in text and "Traceback" not in text
     root = tmp_path / "data" / "7"
     kept = chunks(root, "spins")
-    assert 1 <= len(kept) < 4
+    assert 1 <= len(kept) < 10
     for p in kept:
         install.validate_chunk(p, ("boxes", "centers"))
     assert not list(root.glob(".*.tmp"))  # no half-written file left behind
     before = _mtimes(kept)
     code, out, _ = relay_install(capsys, *args)
     assert code == 0
-    assert f"4 spins ({4 - len(kept)} new)" in out
+    assert f"10 spins ({10 - len(kept)} new)" in out
     assert {k: v for k, v in _mtimes(chunks(root, "spins")).items() if k in before} == before
 
 
