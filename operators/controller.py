@@ -107,6 +107,10 @@ class ControllerOperatorSettings:
              "this long while commanding (s, message time; the robot is blocked, or the "
              "detection it steers by is false); 0 = off")
     stall_px: float = setting(5.0, "progress that resets the stall clock (px)")
+    near_goal_px: float = setting(
+        4.0, "also reached when within this distance and no closer for near_goal_s: far "
+             "from the camera a few px are less than the robot can steer to (px)")
+    near_goal_s: float = setting(1.0, "see near_goal_px (s, message time)")
     motion_window_s: float = setting(
         0.5, "while the robot has driven forward this long (s, message time), the direction "
              "its detected centre moved over that time is its heading; 0 = off")
@@ -170,12 +174,15 @@ class ControllerOperatorSettings:
                              f"{self.robot_margin_extra_px}")
         if not 0 <= self.field_cache <= 256:
             raise ValueError(f"field_cache must be in [0, 256], got {self.field_cache}")
-        for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s", "query_timeout_s"):
+        for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s", "query_timeout_s",
+                     "near_goal_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0 s, got {value}")
         if not (math.isfinite(self.stall_s) and self.stall_s >= 0):
             raise ValueError(f"stall_s must be finite and >= 0 s, got {self.stall_s}")
+        if not (math.isfinite(self.near_goal_px) and self.near_goal_px >= 0):
+            raise ValueError(f"near_goal_px must be finite and >= 0 px, got {self.near_goal_px}")
         if not (math.isfinite(self.stall_px) and self.stall_px > 0):
             raise ValueError(f"stall_px must be finite and > 0 px, got {self.stall_px}")
         if not (math.isfinite(self.motion_window_s) and self.motion_window_s >= 0):
@@ -533,6 +540,9 @@ class Controller:
         if t.progress_stamp is None or distance_px < t.best_distance - needed:
             t.best_distance, t.progress_stamp = distance_px, stamp_ns
             return []
+        if (distance_px <= s.near_goal_px
+                and stamp_ns - t.progress_stamp > round(s.near_goal_s * 1e9)):
+            return self._reached(stamp_ns)  # as close as it gets
         if s.stall_s > 0 and stamp_ns - t.progress_stamp > round(s.stall_s * 1e9):
             detail = (f"stuck: no progress towards the target in {t.cam} for {s.stall_s:g} s "
                       f"({distance_px:.0f} px to go)")

@@ -54,7 +54,9 @@ class ControllerSettings:
     kd: float = setting(0.1, "derivative gain; rad/s of w per rad/s of error rate (s)")
     linear_speed: float = setting(0.2, "cruise linear speed v; m/s")
     max_angular_speed: float = setting(1.5, "|w| limit of the base; rad/s")
-    goal_radius_px: float = setting(4.0, "stop and report reached within this image distance; px")
+    goal_radius_px: float = setting(
+        2.5, "stop and report reached within this image distance; px (well inside a 5 px "
+             "success radius: the detected centre is itself 1-3 px off the true one)")
     image_yaw_sign: int = setting(
         -1, "d(image heading)/dt per unit w: -1 for a camera looking down at the floor "
             "with v pointing down (see module docstring), +1 for a mirrored image")

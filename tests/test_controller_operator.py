@@ -455,3 +455,22 @@ def test_robot_width_from_the_sidecar_keeps_the_centre_off_walls_but_not_doorway
     off = make(tmp_path, robot_margin_share=0.0)
     off.send(K.goal(ROBOT), goal("7", 100, 60))
     assert np.array_equal(off.operator._planning_mask(off.operator.cams["7"], 100.0, 60.0), mask)
+
+
+def test_hovering_just_outside_the_goal_radius_counts_as_reached(mask_dir):
+    h = make(mask_dir, goal_radius_px=2.5, near_goal_px=4.0, near_goal_s=1.0)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    states = []
+    for k in range(15):  # 3.5 px short of the goal, no closer: it cannot steer finer
+        out = h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 96.5),
+                                            heading=math.pi / 2))
+        states += [m.state for m in of(out, Status)]
+        if states:
+            break
+    assert states == ["succeeded"] and 1.0 < 0.1 * k <= 1.2
+    # Still approaching (1 px per 0.1 s): no early stop.
+    h2 = make(mask_dir, goal_radius_px=2.5, near_goal_px=4.0, near_goal_s=0.2)
+    h2.send(K.goal(ROBOT), goal("7", 40, 100))
+    for k, v in enumerate((92.0, 93.0, 94.0, 95.0, 96.0)):
+        assert of(h2.send(K.detection("7"), det("7", 1.0 + 0.5 * k, (40.0, v),
+                                                 heading=math.pi / 2)), Status) == []
