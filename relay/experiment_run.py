@@ -247,8 +247,7 @@ def make_masks(s: Settings, world: Any, cameras: Sequence[str],
             raise RunError(f"drivable mask of camera {cam}: {exc}") from None
         save_mask(path, floor, {"cam": cam, "prompt": prompt, "backend": "region-grow",
                                 "scenario": s.scenario, "robot_width": robot_width})
-        mask = floor
-        say(f"camera {cam}: drivable mask {path} ({100 * np.count_nonzero(mask) / mask.size:.0f}"
+        say(f"camera {cam}: drivable mask {path} ({100 * np.count_nonzero(floor) / floor.size:.0f}"
             " % of the image)")
 
 

@@ -153,8 +153,10 @@ class CameraBar(ProgressBar):
 
 def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
     """One camera's whole install in a worker process: (camera, result, error)."""
+    import torch
+
     install_dir, cam, collect, train, scenario = job
-    torch_threads(train.threads)
+    torch.set_num_threads(train.threads)
     inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
     try:
         return cam, inst.camera(cam), ""
@@ -167,12 +169,6 @@ def default_jobs() -> int:
     import os
 
     return max(1, min(4, os.cpu_count() or 1))
-
-
-def torch_threads(n: int) -> None:
-    import torch
-
-    torch.set_num_threads(n)
 
 
 def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,

@@ -335,12 +335,14 @@ class _Walker:
         self.cell_centre = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS, 2))
         if self.box is not None:
             rows, cols = self._cell(uu, vv)
-            for r in range(COVERAGE_CELLS):
-                for c in range(COVERAGE_CELLS):
-                    sel = (rows == r) & (cols == c)
-                    if np.any(sel):
-                        self.cell_free[r, c] = True
-                        self.cell_centre[r, c] = uu[sel].mean(), vv[sel].mean()
+            cell = (rows * COVERAGE_CELLS + cols).ravel()
+            n = np.bincount(cell, minlength=COVERAGE_CELLS ** 2)
+            free = n > 0
+            self.cell_free = free.reshape(COVERAGE_CELLS, COVERAGE_CELLS)
+            centre = self.cell_centre.reshape(-1, 2)
+            for axis, coord in enumerate((uu, vv)):  # mean pixel of each cell
+                sums = np.bincount(cell, weights=coord, minlength=COVERAGE_CELLS ** 2)
+                centre[free, axis] = sums[free] / n[free]
         self.track: list[tuple[float, float]] = []  # centres while driving straight
         # How a turn shows in the image: +1 or -1 per observed turn (image direction change
         # over commanded angle), summed; a camera looking down gives -1, a mirrored one +1.
