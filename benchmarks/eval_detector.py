@@ -109,6 +109,7 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
     cerr, times, cpu_times = [], [], []
     rows = []  # per moving, fully visible, detected frame: (traj, err, tracked err, h, v)
     full = missed = negs = false = 0
+    visible = []  # per fully visible frame: (true box height px, true centre row px, missed, score)
     last_traj = None
     for traj, frame, t, speed in eval_frames(world, cam, n_pos, n_neg, seed):
         stamp += period if traj == last_traj else TRAJECTORY_GAP_S
@@ -130,6 +131,8 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
         if t.visible_fraction < FULLY_VISIBLE:
             continue
         full += 1
+        visible.append((t.bbox[3] - t.bbox[1] if t.bbox else math.nan, t.center[1],
+                        not o.seen, o.score))
         if not o.seen:
             missed += 1
             continue
@@ -149,7 +152,29 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
             "f_med": float(np.median(fh)), "f_p95": float(np.percentile(fh, 95)),
             "missed": 100 * missed / max(full, 1), "false": 100 * false / max(negs, 1),
             "ms": 1000 * float(np.median(times)), "cpu_ms": 1000 * float(np.median(cpu_times)),
-            "n_full": full, "n_neg": negs, "heading_rows": rows}
+            "n_full": full, "n_neg": negs, "heading_rows": rows, "visible_rows": visible}
+
+
+def miss_report(cam: str, visible: list[tuple]) -> str:
+    """Where the misses are: rates by true box height and image row, and their scores."""
+    if not visible:
+        return f"camera {cam}: no fully visible frames"
+    a = np.array(visible, float)
+    miss = a[:, 2] > 0
+
+    def by(col: int, edges: list[float]) -> str:
+        out = []
+        for lo, hi in itertools.pairwise(edges):
+            sel = (a[:, col] >= lo) & (a[:, col] < hi)
+            if sel.any():
+                out.append(f"[{lo:.0f},{hi:.0f}) n={sel.sum()} miss {100 * miss[sel].mean():.1f}%")
+        return "  ".join(out)
+
+    scores = np.sort(a[miss, 3])
+    return (f"camera {cam}: {miss.sum()} of {len(a)} fully visible frames missed; scores of "
+            f"the missed: {np.round(scores, 3).tolist()[:12]}\n"
+            f"  by true box height px: {by(0, [0, 30, 40, 50, 70, 100, 1000])}\n"
+            f"  by true centre row px: {by(1, [0, 120, 240, 360, 480])}")
 
 
 def heading_report(cam: str, rows: list[tuple], frame_h: int) -> str:
@@ -264,6 +289,7 @@ def main(argv: list[str] | None = None) -> int:
                      seed=a.eval_seed)
         if a.heading_report:
             print(heading_report(cam, r["heading_rows"], det.cfg.frame_h), flush=True)
+            print(miss_report(cam, r["visible_rows"]), flush=True)
         torch.set_num_threads(a.threads)
         r.update(install_s=wall, cpu_s=cpu,
                  lab_med=summ.get("walk_label_err_median_deg", math.nan),

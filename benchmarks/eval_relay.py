@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/eval_relay.py [--scenario default] [--runs 1] [--seed 0]
         [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
+        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...]
 
 What it measures: the relay (operators/planner.py) and the in-camera controllers
 (operators/controller.py, one per camera) driving the simulated robot through the
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import math
 import os
 import random
@@ -54,6 +56,7 @@ from relay.experiment import (
 )
 from relay.fakebus import OperatorHarness
 from relay.human_baseline import HumanBaseline
+from relay.install import InstallError, apply_overrides
 from relay.keyexpr import intersects
 from relay.keys import Keys
 from relay.messages import CameraGraph, CmdVel, Detection, Goal, GraphUpdate, HandoverEdge
@@ -111,10 +114,13 @@ class SimRunner:
     """A :class:`relay.experiment.TraversalRunner` on an in-process World."""
 
     def __init__(self, world: World, points, graph: CameraGraph, mask_dir: Path,
-                 field: str, linear_speed: float, log=print) -> None:
+                 field: str, linear_speed: float, log=print,
+                 planner_overrides: dict | None = None,
+                 controller_overrides: dict | None = None) -> None:
         self.world, self.points, self.log = world, points, log
         self.clock = lambda: world.time_ns / 1e9
-        self.planner = Planner(config.load(PlannerOperatorSettings, robot=R),
+        self.planner = Planner(config.load(PlannerOperatorSettings, robot=R,
+                                           **(planner_overrides or {})),
                                clock=self.clock)
         self.harnesses = [OperatorHarness(self.planner)]
         for cam in world.camera_ids:
@@ -122,7 +128,8 @@ class SimRunner:
                       {"cam": cam, "prompt": [320, 400], "backend": "truth"})
             self.harnesses.append(OperatorHarness(Controller(config.load(
                 ControllerOperatorSettings, robot=R, cam=(cam,), mask_dir=str(mask_dir),
-                field=field, linear_speed=linear_speed, wall_timeout_s=1e6),
+                field=field, linear_speed=linear_speed, wall_timeout_s=1e6,
+                **(controller_overrides or {})),
                 clock=self.clock)))
         self.pending: list[tuple[int, CmdVel]] = []
         self.out: list = []
@@ -232,6 +239,13 @@ class SimRunner:
         return self.human_row[src.index]
 
 
+def changed(base, items: list[str], flag: str) -> dict:
+    """The settings ``KEY=VALUE`` items change (type-checked against ``base``'s fields)."""
+    new = apply_overrides(base, items, flag)
+    return {f.name: getattr(new, f.name) for f in dataclasses.fields(new)
+            if getattr(new, f.name) != getattr(base, f.name)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="default")
@@ -242,9 +256,21 @@ def main(argv=None) -> int:
     ap.add_argument("--linear-speed", type=float,
                     help="controllers' cruise speed (m/s; default: the robot's maximum, the "
                          "speed the human baseline drives at)")
+    ap.add_argument("--planner", action="append", default=[], metavar="KEY=VALUE",
+                    help="a planner operator setting (repeatable), e.g. handover_radius_px=30")
+    ap.add_argument("--controller", action="append", default=[], metavar="KEY=VALUE",
+                    help="a controller operator setting (repeatable), e.g. braking_decel=0")
     ap.add_argument("--csv")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    try:
+        planner_overrides = changed(PlannerOperatorSettings(robot=R), args.planner, "--planner")
+        controller_overrides = changed(ControllerOperatorSettings(robot=R, cam=("x",),
+                                                                  mask_dir="."),
+                                       args.controller, "--controller")
+    except InstallError as exc:
+        print(f"eval_relay: error: {exc}", file=sys.stderr)
+        return 2
 
     world = World(load_scenario(args.scenario))
     unknown = set(args.cycle) - set(world.camera_ids)
@@ -261,7 +287,9 @@ def main(argv=None) -> int:
         speed = args.linear_speed or world.scenario.robot.max_linear
         print(f"controllers cruise at {speed:g} m/s, {args.field} field", flush=True)
         runner = SimRunner(world, points, graph, Path(tmp), args.field, speed,
-                           log=lambda s: print(s, flush=True))
+                           log=lambda s: print(s, flush=True),
+                           planner_overrides=planner_overrides,
+                           controller_overrides=controller_overrides)
         result = run_protocol(runner, cycle=args.cycle, runs=args.runs, seed=args.seed)
     print()
     print(result.table_text())

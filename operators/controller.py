@@ -129,7 +129,15 @@ class ControllerOperatorSettings:
     kd: float = setting(_CTRL.kd, "derivative gain (rad/s of w per rad/s of error rate)")
     goal_radius_px: float = setting(_CTRL.goal_radius_px, "reached within this distance (px)")
     slowdown_radius_px: float = setting(
-        _CTRL.slowdown_radius_px, "speed scales down inside this distance to the goal (px)")
+        _CTRL.slowdown_radius_px, "speed scales down inside this distance to the goal when "
+                                  "the robot's image width is unknown (px)")
+    full_speed_rad: float = setting(
+        _CTRL.full_speed_rad, "heading errors up to this keep the full speed (rad)")
+    robot_diameter_m: float = setting(_CTRL.robot_diameter_m, "the robot's width across (m)")
+    braking_decel: float = setting(
+        _CTRL.braking_decel, "deceleration the goal approach plans with (m/s^2; 0 = linear "
+                             "slow-down)")
+    latency_s: float = setting(_CTRL.latency_s, "frame period plus command latency (s)")
     image_yaw_sign: int = setting(
         _CTRL.image_yaw_sign, "-1 for a camera looking down with v down, +1 if mirrored")
     guard: bool = setting(_CTRL.guard, "slow-down guards on (off = the paper's law)")
@@ -202,7 +210,9 @@ class ControllerOperatorSettings:
             kp=self.kp, kd=self.kd, linear_speed=self.linear_speed,
             max_angular_speed=self.max_angular_speed, goal_radius_px=self.goal_radius_px,
             slowdown_radius_px=self.slowdown_radius_px, image_yaw_sign=self.image_yaw_sign,
-            guard=self.guard)
+            guard=self.guard, full_speed_rad=self.full_speed_rad,
+            robot_diameter_m=self.robot_diameter_m,
+            braking_decel=self.braking_decel, latency_s=self.latency_s)
 
 
 @dataclass
@@ -486,7 +496,8 @@ class Controller:
             return out + self._hold(det.stamp_ns)
         cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field,
                                     through=t.through,
-                                    clearance_bonus_px=self._margin_px(state, det.center[1]))
+                                    clearance_bonus_px=self._margin_px(state, det.center[1]),
+                                    robot_width_px=_robot_width_px(state, det))
         if cmd.status == "stale":
             return out
         if cmd.status == "reached":
@@ -616,6 +627,18 @@ def _goal_region_area(mask: np.ndarray, u: float, v: float) -> int:
         nearest = free[np.argmin(((free - (row, col)) ** 2).sum(1))]
         label = labels[tuple(nearest)]
     return int(np.count_nonzero(labels == label))
+
+
+def _robot_width_px(state: CameraState, det: Detection) -> float | None:
+    """The robot's width in px where it is: the install's measure at its row (robust to a box
+    cut by the image border), else the detected box's width."""
+    if state.robot_width is not None:
+        width = 2.0 * float(state.robot_width.at(det.center[1]))
+        if width > 0:
+            return width
+    if det.bbox is None:
+        return None
+    return max(0.0, det.bbox[2] - det.bbox[0]) or None
 
 
 def _robot_width(meta: dict) -> RobotWidth | None:

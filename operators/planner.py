@@ -70,6 +70,9 @@ class PlannerOperatorSettings:
                                      "learned time) or time (learned time first)")
     handover_radius_px: float = setting(
         _RELAY.handover_radius_px, "hand over within this distance of the handover point (px)")
+    early_handover_px: float = setting(
+        _RELAY.early_handover_px, "hand over already within this distance (px) when the next "
+                                  "camera sees the robot ahead of the handover point (0 = off)")
     success_radius_px: float = setting(
         _RELAY.success_radius_px, "success within this distance of the target (px)")
     handover_timeout_s: float = setting(
@@ -121,6 +124,7 @@ class PlannerOperatorSettings:
     def relay_settings(self) -> RelaySettings:
         return RelaySettings(
             mode=self.cost, handover_radius_px=self.handover_radius_px,
+            early_handover_px=self.early_handover_px,
             success_radius_px=self.success_radius_px,
             handover_timeout_s=self.handover_timeout_s, lost_timeout_s=self.lost_timeout_s,
             locate_timeout_s=self.locate_timeout_s, fresh_s=self.fresh_s,

@@ -19,9 +19,21 @@ stamp older than the last one is stale and returns the previous command unchange
 
 Guards against the paper's failure modes (``guard=True``): linear speed scales with
 ``cos`` of the heading error down to 0 at ``turn_in_place_rad`` (turn on the spot), with the
-distance to the goal inside ``slowdown_radius_px`` (so the turning radius shrinks with the
-distance and the robot cannot orbit the goal), and with the clearance near obstacles (no
-wide arcs into walls after an overshoot). ``guard=False`` is the paper's constant-speed law.
+distance to the goal (so the turning radius shrinks with the distance and the robot cannot
+orbit the goal), and with the clearance near obstacles (no wide arcs into walls after an
+overshoot). ``guard=False`` is the paper's constant-speed law.
+
+Both distance guards need the image scale where the robot is (px per metre). The camera is
+not calibrated, but the robot is known: its detected width in px over its width in metres
+(``robot_diameter_m``) is the local scale, perspective included. With a scale, the goal
+approach is a braking curve: the fastest speed from which the base stops at the goal
+radius, decelerating at ``braking_decel`` after ``latency_s`` (a frame period and the
+command latency); and near obstacles the speed is capped so that the sideways swing of
+correcting the heading error at ``max_angular_speed`` (plus the drift over the latency)
+stays within the clearance. Driving along a wall with a small heading error is then not
+slowed at all. Without a scale (or with ``braking_decel=0``) the speed scales down
+linearly inside ``slowdown_radius_px`` of the goal and below ``clearance_slowdown_px`` of
+clearance.
 """
 
 from __future__ import annotations
@@ -67,15 +79,30 @@ class ControllerSettings:
         0.1, "floor of the goal and clearance slow-down factors (keeps the robot moving)")
     turn_in_place_rad: float = setting(
         1.0, "heading error (rad) at and above which v = 0 (turn on the spot)")
+    full_speed_rad: float = setting(
+        0.35, "heading errors (rad) up to this keep the full speed; v falls cos-shaped from "
+             "here to 0 at turn_in_place_rad")
     clearance_slowdown_px: float = setting(
         20.0, "below this clearance to obstacles v scales down linearly; px (0 = off)")
     max_dt_s: float = setting(
         1.0, "stamp gap (s) beyond which the D term restarts (no derivative over gaps)")
+    robot_diameter_m: float = setting(
+        0.35, "the robot's width across (m; a Kobuki base: 0.35): with its width in the "
+              "image it gives the local image scale")
+    braking_decel: float = setting(
+        0.3, "deceleration (m/s^2) the goal approach plans with, below the base's limit "
+             "(Kobuki: about 0.6) so that scale errors do not overshoot; 0 = the linear "
+             "slow-down inside slowdown_radius_px")
+    latency_s: float = setting(
+        0.15, "time (s) from a robot position to the command it gets acting: a frame "
+              "period plus the command latency")
 
     def __post_init__(self) -> None:
         require_finite(self, "linear_speed", "max_angular_speed", "goal_radius_px", "max_dt_s",
                        above=0)
-        require_finite(self, "kp", "kd", "clearance_slowdown_px", at_least=0)
+        require_finite(self, "kp", "kd", "clearance_slowdown_px", "braking_decel", "latency_s",
+                       at_least=0)
+        require_finite(self, "robot_diameter_m", above=0)
         if self.kp == 0 and self.kd == 0:
             raise ValueError("kp and kd cannot both be 0")
         if self.image_yaw_sign not in (-1, 1):
@@ -87,6 +114,8 @@ class ControllerSettings:
             raise ValueError("min_speed_fraction must be in (0, 1]")
         if not 0 < self.turn_in_place_rad <= math.pi:
             raise ValueError("turn_in_place_rad must be in (0, pi]")
+        if not 0 <= self.full_speed_rad < self.turn_in_place_rad:
+            raise ValueError("full_speed_rad must be in [0, turn_in_place_rad)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,15 +150,17 @@ class HeadingController:
         self._last_stamp = self._last_error = self._last = None
 
     def step(self, center: tuple[float, float], heading: float, stamp_ns: int,
-             field: Field, *, through: bool = False,
-             clearance_bonus_px: float = 0.0) -> ControlCommand:
+             field: Field, *, through: bool = False, clearance_bonus_px: float = 0.0,
+             robot_width_px: float | None = None) -> ControlCommand:
         """Command for one detection at ``center`` (px) with image ``heading`` (rad).
 
         ``through``: the goal is a waypoint the robot passes (a handover point), so there is
         no slow-down towards it; it still reports ``reached`` (and stops) inside
         ``goal_radius_px`` if nobody takes over before. ``clearance_bonus_px`` is added to the
         field's clearance for the slow-down near obstacles: a field planned on a mask shrunk
-        by a margin would otherwise count the margin twice."""
+        by a margin would otherwise count the margin twice. ``robot_width_px``: the robot's
+        width in the image where it is (its box, or the install's measure at that row); it
+        gives the scale of the braking curve and of the clearance cap (module docstring)."""
         s = self.settings
         if self._last_stamp is not None and stamp_ns < self._last_stamp and self._last:
             return dataclasses.replace(self._last, status="stale")
@@ -151,10 +182,11 @@ class HeadingController:
         w = s.image_yaw_sign * (s.kp * error + s.kd * rate)
         w = max(-s.max_angular_speed, min(s.max_angular_speed, w))
 
-        v_cmd = s.linear_speed * (self._speed_factor(error, math.inf if through else dist,
-                                                     field.clearance(u, v)
-                                                     + clearance_bonus_px)
-                                  if s.guard else 1.0)
+        scale = (robot_width_px / s.robot_diameter_m
+                 if robot_width_px is not None and robot_width_px > 0 else None)
+        v_cmd = s.linear_speed * (self._speed_factor(
+            error, math.inf if through else dist,
+            field.clearance(u, v) + clearance_bonus_px, scale) if s.guard else 1.0)
         status: Status = "driving" if v_cmd > 0 else "turning"
         self._last_stamp, self._last_error = stamp_ns, error
         self._last = ControlCommand(v_cmd, w, status, stamp_ns, dist, error, desired)
@@ -164,15 +196,39 @@ class HeadingController:
         self._last_stamp, self._last_error, self._last = cmd.stamp_ns, None, cmd
         return cmd
 
-    def _speed_factor(self, error: float, dist: float, clearance: float) -> float:
-        """Fraction of the cruise speed (0..1) from heading error, goal distance, clearance."""
+    def _speed_factor(self, error: float, dist: float, clearance: float,
+                      scale: float | None = None) -> float:
+        """Fraction of the cruise speed (0..1) from heading error, goal distance (px) and
+        clearance (px); ``scale`` (px per metre at the robot) selects the braking curve and
+        the swing cap over the linear slow-downs."""
         s = self.settings
         c_thr = math.cos(s.turn_in_place_rad)
-        # cos-shaped: ~1 for small errors, 0 at and beyond the turn-in-place threshold.
-        heading = max(0.0, (math.cos(error) - c_thr) / (1.0 - c_thr)) \
+        # cos-shaped: 1 up to full_speed_rad, 0 at and beyond the turn-in-place threshold.
+        heading = min(1.0, max(0.0, (math.cos(error) - c_thr)
+                               / (math.cos(s.full_speed_rad) - c_thr))) \
             if s.turn_in_place_rad < math.pi else 0.5 * (1.0 + math.cos(error))
-        goal = max(s.min_speed_fraction, min(1.0, dist / s.slowdown_radius_px))
+        if scale is not None and s.braking_decel > 0:
+            goal = self._braking_speed(max(0.0, dist - s.goal_radius_px) / scale) \
+                / s.linear_speed
+        else:
+            goal = dist / s.slowdown_radius_px
         near = 1.0
         if s.clearance_slowdown_px > 0:
-            near = max(s.min_speed_fraction, min(1.0, clearance / s.clearance_slowdown_px))
+            if scale is not None:
+                # Sideways travel (m per m/s of v) while the heading error is corrected at
+                # full turn rate, plus the drift over the latency.
+                swing = ((1.0 - math.cos(error)) / s.max_angular_speed
+                         + s.latency_s * abs(math.sin(error)))
+                near = math.inf if swing <= 0 else clearance / scale / swing / s.linear_speed
+            else:
+                near = clearance / s.clearance_slowdown_px
+        goal = max(s.min_speed_fraction, min(1.0, goal))
+        near = max(s.min_speed_fraction, min(1.0, near))
         return heading * goal * near
+
+    def _braking_speed(self, distance_m: float) -> float:
+        """The highest speed (m/s) from which the base stops within ``distance_m``: it goes
+        on for ``latency_s``, then decelerates at ``braking_decel``."""
+        s = self.settings
+        a, lag = s.braking_decel, s.latency_s
+        return a * (math.sqrt(lag * lag + 2.0 * distance_m / a) - lag)

@@ -34,6 +34,7 @@ import json
 import math
 import os
 import random
+import shlex
 import shutil
 import signal
 import subprocess
@@ -88,6 +89,8 @@ class Settings:
     json: Path | None = None
     record: Path | None = None  # Rerun recording of the protocol (relay run viz --save)
     install_jobs: int | None = None  # cameras installed at once (None: one per core, <= 4)
+    controller_args: tuple[str, ...] = ()  # extra flags of `relay run controller`
+    planner_args: tuple[str, ...] = ()  # extra flags of `relay run planner`
 
 
 def default_cycle(scenario: str, cameras: Sequence[str]) -> tuple[str, ...]:
@@ -624,8 +627,8 @@ class Experiment:
             stack.start("controller", "run", "controller", *net, "--robot", ROBOT,
                         "--cam", *self.cameras, "--mask-dir", str(s.dir / "masks"),
                         "--linear-speed", str(self.world.scenario.robot.max_linear),
-                        "--no-follow-plans")
-            stack.start("planner", "run", "planner", *net, "--robot", ROBOT)
+                        "--no-follow-plans", *s.controller_args)
+            stack.start("planner", "run", "planner", *net, "--robot", ROBOT, *s.planner_args)
             self._wait_subscribed(bus, stack, keys.traverse(ROBOT), "planner", 60.0)
             self._wait_subscribed(bus, stack, keys.goal(ROBOT), "controller", 60.0)
             t4 = time.perf_counter()
@@ -795,6 +798,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a traversal with no outcome after this long stops the run (wall s)")
     p.add_argument("--step-timeout-s", type=float, default=5.0,
                    help="the simulator's longest lockstep wait for the pipeline (wall s)")
+    p.add_argument("--controller-args", default="", metavar="FLAGS",
+                   help="extra flags for the controllers, e.g. \"--braking-decel 0\" (see "
+                        "relay run controller --help)")
+    p.add_argument("--planner-args", default="", metavar="FLAGS",
+                   help="extra flags for the planner, e.g. \"--early-handover-px 0\"")
     p.add_argument("--csv", type=Path, help="write one row per traversal here")
     p.add_argument("--json", type=Path, help="write the table, figures and records here")
     p.add_argument("--record", type=Path, metavar="FILE.rrd",
@@ -809,7 +817,9 @@ def main(argv: list[str] | None = None) -> int:
         cycle=tuple(args.cycle or ()), collect=args.collect, train=args.train,
         walk_frames=args.walk_frames, graph_wall_s=args.graph_wall_s,
         traversal_wall_s=args.traversal_wall_s, step_timeout_s=args.step_timeout_s,
-        csv=args.csv, json=args.json, record=args.record, install_jobs=args.install_jobs)
+        csv=args.csv, json=args.json, record=args.record, install_jobs=args.install_jobs,
+        controller_args=tuple(shlex.split(args.controller_args)),
+        planner_args=tuple(shlex.split(args.planner_args)))
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _interrupt)

@@ -618,11 +618,16 @@ class Installer:
 
     def orientation_step(self, data: CameraData) -> dict[str, Any]:
         from relay.detector.model import load_checkpoint, save_checkpoint
-        from relay.detector.train import orient_data, train_orientation
+        from relay.detector.train import (
+            CALIBRATION_VERSION,
+            calibrate_min_score,
+            orient_data,
+            train_orientation,
+        )
 
         settings = dataclasses.asdict(self.train)
         inputs = {"position": data.entry("position")["outputs"],
-                  "walk": data.entry("walk")["outputs"]}
+                  "walk": data.entry("walk")["outputs"], "calibration": CALIBRATION_VERSION}
         if self.is_done(data, "orientation", settings, inputs,
                         lambda: checkpoint_output(data.model_path, data.cam)):
             return self._result(data, "orientation")
@@ -644,16 +649,22 @@ class Installer:
                                "(--collect walk_frames=N) or train the position detector "
                                "longer (--train max_steps=N) and run again") from None
         self.bar.end()
+        config, calibration = calibrate_min_score(ck.model, data.root, seed=self.train.seed)
+        metrics.update(calibration)
         summary = {**ck.data_summary, **data.entry("walk")["summary"], "stages": STAGES_ALL,
                    "heading_labels": len(odata.heading),
                    "install_s": round(self._seconds(data) + time.perf_counter() - t0, 1)}
-        save_checkpoint(data.model_path, ck.model, ck.config, data.cam, _jsonable(summary),
+        save_checkpoint(data.model_path, ck.model, config, data.cam, _jsonable(summary),
                         _jsonable(metrics))
         data.finish("orientation", settings, inputs,
                     checkpoint_output(data.model_path, data.cam), _jsonable(metrics),
                     time.perf_counter() - t0)
         self.say(f"camera {data.cam}: orientation estimator trained on {len(odata.heading)} "
-                 f"heading labels in {time.perf_counter() - t0:.1f} s")
+                 f"heading labels in {time.perf_counter() - t0:.1f} s; score threshold "
+                 f"{config.min_score:.3f} ({calibration['score_neg_false']} of "
+                 f"{calibration['score_neg_n']} frames without the robot fired, best "
+                 f"{calibration['score_neg_max']:.3f}; robot's 2nd percentile "
+                 f"{calibration['score_pos_p02']:.3f})")
         return self._result(data, "orientation")
 
     def position_only(self, data: CameraData) -> dict[str, Any]:

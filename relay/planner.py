@@ -25,7 +25,10 @@ controller reported ``stuck`` (commands that did not move the detection) while a
 camera sees the robot. Steps before the last are given as waypoints (``Goal.through``): the
 controller keeps its speed through a handover point. Control passes from camera ``c`` to
 the next camera ``n`` when the robot's detected centre in ``c`` is within
-``handover_radius_px`` of the handover point and ``n`` sees the robot. If ``n`` has not seen
+``handover_radius_px`` of the handover point and ``n`` sees the robot (scoring at least
+``weak_sighting_ratio`` of ``c``'s score), or already within
+``early_handover_px`` when ``n`` sees the robot at least as close to its next target as the
+handover point is (cutting the corner the point would make). If ``n`` has not seen
 it ``handover_timeout_s`` after the robot reached the handover region (or its controller
 stopped there), the handover failed: that edge is excluded and the relay
 re-plans. It also re-plans when a camera on the remaining route becomes unavailable (gone
@@ -354,6 +357,10 @@ class RelaySettings:
                                      "time) or time (learned time; ties by handovers)")
     handover_radius_px: float = setting(
         10.0, "hand over when the robot is within this distance of the handover point (px)")
+    early_handover_px: float = setting(
+        100.0, "hand over already within this distance of the handover point (px) when the "
+              "next camera sees the robot at least as close to its next target as the "
+              "handover point is (0 = off)")
     success_radius_px: float = setting(
         5.0, "success: stopped with the detected centre within this distance of the "
              "target (px)")
@@ -389,7 +396,7 @@ class RelaySettings:
         require_finite(self, "handover_radius_px", "success_radius_px", "handover_timeout_s",
                        "lost_timeout_s", "locate_timeout_s", "fresh_s", "camera_silent_s",
                        "timeout_s", above=0)
-        require_finite(self, "settle_s", "ack_timeout_s", at_least=0)
+        require_finite(self, "settle_s", "ack_timeout_s", "early_handover_px", at_least=0)
         if self.max_replans < 0:
             raise ValueError(f"max_replans must be >= 0, got {self.max_replans}")
         if not 0 <= self.weak_sighting_ratio <= 1:
@@ -750,9 +757,12 @@ class Relay:
             return []
         edge = t.route.edges[t.step]
         here = self.latest.get(edge.src)
-        near = (self.sees(edge.src) and here is not None and here.center is not None
-                and math.dist(here.center, edge.src_px) <= self.settings.handover_radius_px)
-        if near and self.sees(edge.dst):
+        if not self.sees(edge.src) or here is None or here.center is None:
+            return []
+        to_point = math.dist(here.center, edge.src_px)
+        near = to_point <= self.settings.handover_radius_px
+        if (near or (to_point <= self.settings.early_handover_px
+                     and self._ahead_in_next(t, edge))) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
             t.handovers += 1
@@ -763,6 +773,26 @@ class Relay:
         if near and t.handover_wait_since is None:
             t.handover_wait_since = self.now_ns
         return []
+
+    def _can_take_over(self, edge: HandoverEdge) -> bool:
+        """Whether the next camera sees the robot now, as strongly as a start camera must
+        (at least ``weak_sighting_ratio`` of the score in the camera in control): a false
+        detection there must not take the robot over."""
+        if not self.sees(edge.dst):
+            return False
+        return (self.latest[edge.dst].score
+                >= self.settings.weak_sighting_ratio * self.latest[edge.src].score)
+
+    def _ahead_in_next(self, t: _Traversal, edge: HandoverEdge) -> bool:
+        """Whether the next camera sees the robot at least as close to its own target as the
+        handover point is (straight image distance): handing over there cuts the corner the
+        handover point would make."""
+        there = self.latest.get(edge.dst)
+        if there is None or there.center is None or t.route is None:
+            return False
+        nxt = t.route.steps((t.goal.u, t.goal.v))[t.step + 1]
+        target = (nxt.u, nxt.v)
+        return math.dist(there.center, target) <= math.dist(edge.dst_px, target)
 
     def _check_settled(self, t: _Traversal, det: Detection) -> list[Message]:
         assert t.settle_since is not None and t.route is not None

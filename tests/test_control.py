@@ -148,10 +148,95 @@ def test_a_waypoint_is_passed_at_cruise_speed_but_still_reached() -> None:
     assert c.step((200.0, 240.0), 1.2, 0, f, through=True).v == 0.0
 
 
+def test_small_heading_errors_keep_full_speed() -> None:
+    f = open_field()
+    c = HeadingController(ControllerSettings(linear_speed=0.2, full_speed_rad=0.35,
+                                             turn_in_place_rad=1.0))
+    desired = math.atan2(*reversed(f.direction(200.0, 240.0)))
+    assert c.step((200.0, 240.0), desired - 0.3, 0, f).v == pytest.approx(0.2)
+    c.reset()
+    slowed = c.step((200.0, 240.0), desired - 0.6, 0, f).v
+    expected = (math.cos(0.6) - math.cos(1.0)) / (math.cos(0.35) - math.cos(1.0))
+    assert slowed == pytest.approx(0.2 * expected, rel=1e-3)
+
+
+def test_braking_curve_from_the_robot_width() -> None:
+    """35 px wide = 0.35 m: 100 px per metre. 10 px from the goal (7.5 px past the goal
+    radius, 0.075 m) the base may still go at a*(sqrt(lag^2 + 2d/a) - lag) m/s."""
+    f = open_field()
+    s = ControllerSettings(linear_speed=0.3, braking_decel=0.3, latency_s=0.15,
+                           goal_radius_px=2.5)
+    c = HeadingController(s)
+    near = c.step((490.0, 240.0), 0.0, 0, f, robot_width_px=35.0)
+    expected = 0.3 * (math.sqrt(0.15**2 + 2 * 0.075 / 0.3) - 0.15)
+    assert near.v == pytest.approx(expected, rel=1e-3)
+    c.reset()
+    assert c.step((400.0, 240.0), 0.0, 0, f, robot_width_px=35.0).v == pytest.approx(0.3)
+    c.reset()  # the same spot seen at half the scale is twice as far in metres: faster
+    assert c.step((490.0, 240.0), 0.0, 0, f, robot_width_px=17.5).v > near.v
+    c.reset()  # no width (or braking off): the linear slow-down inside 60 px
+    assert c.step((490.0, 240.0), 0.0, 0, f).v == pytest.approx(0.3 * 10 / 60, rel=1e-3)
+
+
+def test_braking_stops_an_accelerating_base_at_the_goal_sooner_than_the_linear_slowdown():
+    """A base with a 0.6 m/s^2 limit, commands acting 50 ms late, detections at 10 Hz,
+    driving 2 m straight at a goal: it stops inside 5 px either way, the braking curve in
+    less time."""
+    f = open_field()
+
+    def drive(width: float | None) -> tuple[float, float]:
+        c = HeadingController(ControllerSettings(linear_speed=0.3, goal_radius_px=2.5))
+        u, v_now, v_cmd, t, pending = 300.0, 0.3, 0.3, 0.0, []
+        while t < 60.0:
+            if round(t * 1000) % 100 == 0:
+                cmd = c.step((u, 240.0), 0.0, round(t * 1e9), f, robot_width_px=width)
+                if cmd.reached:
+                    pending.append((t + 0.05, 0.0))
+                    break
+                pending.append((t + 0.05, cmd.v))
+            while pending and pending[0][0] <= t + 1e-9:
+                v_cmd = pending.pop(0)[1]
+            v_now += max(-0.6 * 0.01, min(0.6 * 0.01, v_cmd - v_now))
+            u += v_now * 0.01 * 100.0  # 100 px per metre
+            t += 0.01
+        while v_now > 0 or pending:  # the stop acts, then the base brakes
+            while pending and pending[0][0] <= t + 1e-9:
+                v_cmd = pending.pop(0)[1]
+            v_now = max(0.0, v_now - 0.6 * 0.01) if v_cmd == 0 else v_now
+            u += v_now * 0.01 * 100.0
+            t += 0.01
+        return abs(u - 500.0), t
+
+    braked_error, braked_s = drive(35.0)
+    linear_error, linear_s = drive(None)
+    assert braked_error <= 5.0 and linear_error <= 5.0
+    assert braked_s < linear_s - 2.0
+
+
+def test_clearance_caps_the_sideways_swing_not_driving_along_a_wall() -> None:
+    """6 px from a wall at 100 px per metre: along the wall the speed is not cut; with a
+    0.8 rad heading error it is capped so that the swing of turning back (plus the drift
+    over the latency) fits in the 0.06 m of clearance."""
+    f = open_field()
+    s = ControllerSettings(linear_speed=0.3, turn_in_place_rad=1.2, full_speed_rad=0.9,
+                           max_angular_speed=1.5, latency_s=0.15)
+    c = HeadingController(s)
+    du, dv = f.direction(200.0, 15.0)
+    along = math.atan2(dv, du)
+    assert c.step((200.0, 15.0), along, 0, f, robot_width_px=35.0).v == pytest.approx(0.3)
+    c.reset()
+    swung = c.step((200.0, 15.0), along - 0.8, 0, f, robot_width_px=35.0)
+    swing = (1 - math.cos(0.8)) / 1.5 + 0.15 * math.sin(0.8)
+    assert swung.v == pytest.approx(0.06 / swing, rel=1e-2)
+    assert swung.v < 0.3
+
+
 def test_settings_validated_on_load() -> None:
     for bad in ({"kp": -1.0}, {"image_yaw_sign": 0}, {"goal_radius_px": 0.0},
                 {"slowdown_radius_px": 2.0}, {"turn_in_place_rad": 4.0},
-                {"min_speed_fraction": 0.0}, {"kp": 0.0, "kd": 0.0}):
+                {"min_speed_fraction": 0.0}, {"kp": 0.0, "kd": 0.0},
+                {"full_speed_rad": 1.5}, {"robot_diameter_m": 0.0},
+                {"braking_decel": -1.0}):
         with pytest.raises(ConfigError):
             load(ControllerSettings, **bad)
     assert load(ControllerSettings, kp=3).kp == 3.0

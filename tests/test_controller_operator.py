@@ -1,5 +1,6 @@
 """The in-camera controller operator on synthetic masks, without a simulator or network."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -101,7 +102,9 @@ def test_a_through_goal_keeps_cruise_speed_near_the_waypoint(mask_dir):
     plain.send(K.goal(ROBOT), goal("7", 40, 100))
     through.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="7", u=40, v=100, goal_id="g1#1.0",
                                      stamp_ns=5, through=True))
-    near = det("7", 1.0, (40.0, 80.0), heading=math.pi / 2)  # 20 px before the goal
+    # 5 px before the goal; 35 px wide: 0.35 m is 35 px, so 2.5 px to brake in
+    near = dataclasses.replace(det("7", 1.0, (40.0, 95.0), heading=math.pi / 2),
+                               bbox=(22.5, 80.0, 57.5, 110.0))
     [(_, slow)] = plain.send(K.detection("7"), near)
     [(_, fast)] = through.send(K.detection("7"), near)
     assert fast.v == pytest.approx(through.operator.settings.linear_speed, rel=0.01)

@@ -72,6 +72,10 @@ def test_detector_output_contract() -> None:
     assert msg.seen and msg.seq == 3 and msg.stamp_ns == 42 and msg.detector == "v1"
     x0, y0, x1, y1 = msg.bbox
     assert x0 <= x1 and y0 <= y1 and -math.pi <= msg.heading <= math.pi
+    # the install's per-camera score threshold: the same frame scoring below it is not seen
+    high = DetectorConfig(**{**cfg0.to_dict(), "min_score": msg.score + 1e-3})
+    unseen = Detector(_model(cfg=high), "7").detect(frame)
+    assert not unseen.seen and unseen.score == pytest.approx(msg.score, rel=1e-4)
 
 
 def test_checkpoint_round_trip(tmp_path) -> None:

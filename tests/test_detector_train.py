@@ -21,6 +21,8 @@ from relay.detector.collect import (
     collect_spins,
     collect_walk,
     load_kind,
+    pack_jpegs,
+    save_chunk,
 )
 from relay.detector.labels import headings_from_track, wrap_angle
 from relay.detector.model import (
@@ -290,3 +292,54 @@ def test_pasted_robots_are_labelled_where_they_were_pasted(world: World, spin_di
     both = position_data(spin_dir, 0.2, paste_frames=12)
     assert len(both.frames) == len(data.frames) + 12
     assert both.val.sum() == data.val.sum()  # the held-out frames stay real
+
+
+class _ScoreByBrightness:
+    """Stands in for relay.detector.model.Detector: every frame is 'seen' with a score equal
+    to its mean grey level / 255 (so a test chooses each frame's score); black frames and
+    scores below the config's min_score are not seen."""
+
+    def __init__(self, model, camera_id, version=""):
+        self.cfg = model.cfg
+
+    def detect(self, frame, with_heading=True):
+        score = float(frame.mean()) / 255.0
+        if score < 0.01 or score < self.cfg.min_score:
+            return DetectorOutput(False, score=score)
+        return DetectorOutput(True, (0.0, 0.0, 1.0, 1.0), (0.5, 0.5), None, score)
+
+
+def _grey_chunk(root, kind, levels, **arrays) -> None:
+    frames = [np.full((48, 64, 3), lv, np.uint8) for lv in levels]
+    save_chunk(root / f"{kind}_000.npz", **pack_jpegs(frames, 95),
+               stamp_ns=np.arange(len(frames), dtype=np.int64), **arrays)
+
+
+@pytest.mark.parametrize(("neg_level", "expected"), [
+    (20, 1.5 * 20 / 255),  # a persistent false peak: 1.5 x its score, well below the robot
+    (0, 0.0),  # nothing fires on the empty scene: no threshold
+    (120, 0.5 * 150 / 255),  # close to the robot's scores: capped at half its low end
+])
+def test_score_threshold_sits_between_the_empty_scene_and_the_robot(
+        tmp_path, monkeypatch, neg_level, expected) -> None:
+    import relay.detector.train as train_mod
+
+    monkeypatch.setattr(train_mod, "Detector", _ScoreByBrightness)
+    _grey_chunk(tmp_path, "negatives", [neg_level] * 10)
+    n = 40
+    _grey_chunk(tmp_path, "spins", np.linspace(150, 250, n).round(),
+                boxes=np.zeros((n, 4), np.float32), centers=np.zeros((n, 2), np.float32))
+    seen = np.zeros(n, bool)
+    seen[::2] = True  # the walk's frames where the robot was followed count; not the rest
+    _grey_chunk(tmp_path, "walk", np.where(seen, 200, 5), seen=seen,
+                det_center=np.zeros((n, 2)), det_box=np.zeros((n, 4)),
+                cmd=np.zeros((n, 2)), straight=np.zeros(n, bool))
+    model = DetectorModel(DetectorConfig())
+    cfg, info = train_mod.calibrate_min_score(model, tmp_path)
+    # JPEG moves a flat grey level by about one step
+    assert cfg.min_score == pytest.approx(expected, abs=2.5 / 255)
+    assert model.cfg is cfg  # the model carries it into its checkpoint
+    assert info["score_neg_n"] == 10 and info["score_pos_n"] == 60
+    assert info["score_pos_below"] == 0
+    assert info["score_neg_false"] == (10 if neg_level else 0)
+    assert info["score_neg_false_after"] == (10 if neg_level == 120 else 0)

@@ -128,7 +128,7 @@ def test_goals_on_the_controllers_key_are_not_traversals():
 
 
 def test_hand_over_only_within_the_radius_and_when_the_next_camera_sees():
-    h = make()
+    h = make(early_handover_px=0)
     start(h)
     assert of(see(h, 2.0, c7=(80.0, 50.0), c5=(3.0, 3.0)), Goal) == []  # 20 px away
     assert of(see(h, 3.0, c7=(95.0, 50.0)), Goal) == []  # close, but 5 sees nothing
@@ -143,6 +143,38 @@ def test_hand_over_only_within_the_radius_and_when_the_next_camera_sees():
     assert (goal.cam, goal.u, goal.v, goal.goal_id) == ("4", 30.0, 40.0, "g1#1.2")
     assert not goal.through  # the target itself: slow down and stop there
     assert statuses(out) == [("handover", "4", 2)]
+
+
+def test_early_handover_when_the_next_camera_sees_the_robot_ahead_of_the_point():
+    """Edge 7 -> 5: the point is (0, 0) in camera 5, whose next target is (60, 10), 60.8 px
+    away. Within early_handover_px of the point in 7, camera 5 takes over as soon as it sees
+    the robot at least that close to (60, 10): the robot need not detour to the point."""
+    h = make(early_handover_px=40)
+    start(h)
+    assert of(see(h, 2.0, c7=(50.0, 50.0), c5=(30.0, 20.0)), Goal) == []  # 50 px: too far
+    assert of(see(h, 2.5, c7=(70.0, 50.0), c5=(-5.0, 30.0)), Goal) == []  # 5: behind it
+    out = see(h, 3.0, c7=(70.0, 50.0), c5=(20.0, 20.0))  # 30 px in 7; 41 px to go in 5
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v) == ("5", 60.0, 10.0)
+    assert statuses(out) == [("handover", "5", 1)]
+
+
+def test_a_weak_sighting_in_the_next_camera_does_not_take_over():
+    """Camera 5 reports the robot at score 0.2 while 7 sees it at 0.9: below
+    weak_sighting_ratio (0.5) of it, a false detection, even at the handover point."""
+    h = make(early_handover_px=0)
+    start(h)
+
+    def frame(t, score5):
+        out = []
+        for cam in ("4", "8"):
+            out += h.send(K.detection(cam), det(cam, t))
+        out += h.send(K.detection("5"), scored("5", t, (10.0, 60.0), score5))
+        return of(out + h.send(K.detection("7"), det("7", t, (99.0, 50.0))), Goal)
+
+    assert frame(2.0, 0.2) == [] and frame(3.0, 0.2) == []
+    [goal] = frame(3.1, 0.6)
+    assert goal.cam == "5"
 
 
 def test_a_stale_detection_of_the_next_camera_does_not_count_as_seeing():

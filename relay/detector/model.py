@@ -70,6 +70,9 @@ class DetectorConfig:
     heat_threshold: float = 0.1  # PositionNet peak below this -> not seen (the refiner's
     # objectness rejects false peaks, so this is low: far robots on unseen floor peak low)
     obj_threshold: float = 0.5  # refiner objectness below this -> not seen
+    min_score: float = 0.0  # score (peak * objectness) below this -> not seen; set per
+    # camera by the install above what its frames without the robot score (a doorway, a
+    # chair that looks like the robot to an under-trained detector)
     orient_mask: bool = True  # orientation sees the robot on grey (background subtracted)
     orient_mirror: bool = True  # average the heading of the crop and of its mirror image
     mask_lo: float = 6.0  # grey levels of |frame - background| where the mask starts ...
@@ -355,7 +358,7 @@ class Detector:
         r = self.model.refiner(to_tensor(crop)[None])[0].numpy()
         obj = 1.0 / (1.0 + math.exp(-float(r[6])))
         score = peak * obj
-        if obj < cfg.obj_threshold:
+        if obj < cfg.obj_threshold or score < cfg.min_score:
             return DetectorOutput(False, score=score, extra={"peak": peak, "obj": obj})
         center = (cu + r[0] * side, cv_ + r[1] * side)
         x0, y0, x1, y1 = (cu + r[2] * side, cv_ + r[3] * side, cu + r[4] * side,

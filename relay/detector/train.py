@@ -32,6 +32,7 @@ set is whole straight runs.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -831,6 +832,49 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
 
 # -- whole install ---------------------------------------------------------------------------------
 
+# -- the score threshold ---------------------------------------------------------------------------
+#
+# An under-trained detector can fire on the same spot of an empty scene in every frame (a
+# doorway, a chair). The install has frames of the empty scene (the negatives) and of the
+# robot (spins, walk), so it sets each camera's threshold between the two.
+
+NEG_MARGIN = 1.5  # the threshold sits this many times above the best empty-scene score ...
+POS_SHARE = 0.5  # ... but at most this share of the robot's low scores (2nd percentile)
+CALIBRATION_VERSION = 1  # part of the orientation step's inputs: a change re-calibrates
+
+
+def calibrate_min_score(model: DetectorModel, root: Path, max_positives: int = 150,
+                        seed: int = 0) -> tuple[DetectorConfig, dict[str, float]]:
+    """The model's config with ``min_score`` set from this camera's frames without the robot
+    (``negatives`` chunks) and with it (``spins``, and the walk's frames where the robot was
+    followed, up to ``max_positives`` in all), and the figures that chose it."""
+    cfg = dataclasses.replace(model.cfg, min_score=0.0)
+    model.cfg = cfg
+    det = Detector(model, "calibration")
+    neg = [det.detect(f, with_heading=False) for ch in load_kind(root, "negatives")
+           for f in unpack_jpegs(ch)]
+    neg_max = max((o.score for o in neg if o.seen), default=0.0)
+    frames = [f for ch in load_kind(root, "spins") for f in unpack_jpegs(ch)]
+    for ch in load_kind(root, "walk"):
+        frames += [f for f, seen in zip(unpack_jpegs(ch), ch["seen"], strict=True)
+                   if seen]
+    rng = np.random.default_rng([seed, 83])
+    pick = rng.choice(len(frames), min(len(frames), max_positives), replace=False) \
+        if frames else []
+    pos = [det.detect(frames[i], with_heading=False) for i in pick]
+    pos_scores = np.array([o.score for o in pos if o.seen])
+    pos_low = float(np.percentile(pos_scores, 2)) if len(pos_scores) else 0.0
+    threshold = min(NEG_MARGIN * neg_max, POS_SHARE * pos_low) if neg_max > 0 else 0.0
+    cfg = dataclasses.replace(cfg, min_score=round(threshold, 4))
+    model.cfg = cfg
+    info = {"score_neg_n": len(neg), "score_neg_false": sum(o.seen for o in neg),
+            "score_neg_max": round(neg_max, 4), "score_pos_n": len(pos),
+            "score_pos_p02": round(pos_low, 4), "min_score": cfg.min_score,
+            "score_pos_below": int((pos_scores < cfg.min_score).sum()),
+            "score_neg_false_after": sum(o.seen and o.score >= cfg.min_score for o in neg)}
+    return cfg, info
+
+
 def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
                    collect: CollectSettings | None = None, train: TrainSettings | None = None,
                    cfg: DetectorConfig | None = None, cb: Callback | None = None,
@@ -863,10 +907,13 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     odata = orient_data(root, train.val_fraction, background)
     summary["heading_labels"] = len(odata.heading)
     metrics.update(train_orientation(model, odata, train, cb))
+    cfg, calibration = calibrate_min_score(model, root, seed=train.seed)
+    metrics.update(calibration)
     summary["install_s"] = round(time.perf_counter() - t0, 1)
     save_checkpoint(checkpoint, model, cfg, cam, summary, metrics)
     return {**summary, **metrics}
 
 
-__all__ = ["REFINE_OUT", "TrainSettings", "install_camera", "orient_data", "position_data",
-           "train_orientation", "train_position", "train_refiner"]
+__all__ = ["REFINE_OUT", "TrainSettings", "calibrate_min_score", "install_camera",
+           "orient_data", "position_data", "train_orientation", "train_position",
+           "train_refiner"]
