@@ -119,6 +119,9 @@ class ControllerOperatorSettings:
     motion_override_deg: float = setting(
         45.0, "use the heading from motion instead of the detector's when they differ by "
               "more than this (deg): a front/back confusion or a bad estimate far away")
+    heading_gain: float = setting(
+        0.5, "weight of a detection's heading against the heading predicted from the last "
+             "one and the commanded turn rate (1 = the detection's alone)")
     coast_s: float = setting(
         0.3, "when the camera in control misses the robot, repeat the last command this "
              "long (s, message time) and then command a stop; every detection of that camera "
@@ -201,6 +204,8 @@ class ControllerOperatorSettings:
         if not 0 <= self.motion_override_deg <= 180:
             raise ValueError(f"motion_override_deg must be in [0, 180], got "
                              f"{self.motion_override_deg}")
+        if not 0 < self.heading_gain <= 1:
+            raise ValueError(f"heading_gain must be in (0, 1], got {self.heading_gain}")
         if not (math.isfinite(self.coast_s) and self.coast_s >= 0):
             raise ValueError(f"coast_s must be finite and >= 0 s, got {self.coast_s}")
         self.controller_settings()  # validates the gains, speeds and radii
@@ -239,6 +244,8 @@ class Target:
     track: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
     last_cmd: tuple[float, float] = (0.0, 0.0)  # (v, w) of the last steering command
     last_cmd_stamp: int | None = None  # detection stamp it answered
+    heading_est: float | None = None  # filtered image heading (rad), see _filtered_heading
+    heading_stamp: int | None = None  # detection stamp of heading_est
 
 
 @dataclass
@@ -263,6 +270,9 @@ class Controller:
         self.target: Target | None = None
         self.seq = 0
         self.heading_overrides = 0  # detections steered by the heading from motion
+        #: the newest detection of each camera served, to act on at once when a goal for
+        #: that camera arrives (a handover): it may have come just before the goal
+        self.latest: dict[str, Detection] = {}
 
     # --- setup ------------------------------------------------------------------------------
     def setup(self, ctx: runtime.Context) -> None:
@@ -448,8 +458,17 @@ class Controller:
                          and _traversal(goal.goal_id) == _traversal(t.goal_id))
         if goal.cam not in self.cams:
             return out  # another camera's controller drives now
-        return out + self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns,
-                                through=goal.through)
+        out += self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns,
+                          through=goal.through)
+        # The detection that made the planner hand over has usually reached this controller
+        # before the goal did: answer it now rather than one frame later (and a simulator in
+        # lockstep, waiting for the command of this frame, does not stall).
+        det = self.latest.get(goal.cam)
+        t = self.target
+        if (det is not None and t is not None and t.cam == goal.cam and t.goal_id == goal.goal_id
+                and det.stamp_ns >= goal.stamp_ns - GOAL_DETECTION_AGE_NS):
+            out += self.on_detection(K_DETECTION, det) or []
+        return out
 
     def on_plan(self, key: str, plan: Plan):
         if plan.robot != self.settings.robot or not self.settings.follow_plans:
@@ -465,6 +484,10 @@ class Controller:
 
     # --- control ----------------------------------------------------------------------------
     def on_detection(self, key: str, det: Detection):
+        if det.cam in self.cams:
+            newest = self.latest.get(det.cam)
+            if newest is None or det.stamp_ns >= newest.stamp_ns:
+                self.latest[det.cam] = det
         t = self.target
         if t is None or det.cam != t.cam:
             return None
@@ -494,6 +517,7 @@ class Controller:
         if heading is None:  # no heading yet: cannot steer, but the robot is not lost
             t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
             return out + self._hold(det.stamp_ns)
+        heading = self._filtered_heading(t, heading, det.stamp_ns)
         cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field,
                                     through=t.through,
                                     clearance_bonus_px=self._margin_px(state, det.center[1]),
@@ -541,6 +565,23 @@ class Controller:
             return det.heading
         self.heading_overrides += 1
         return motion
+
+    def _filtered_heading(self, t: Target, measured: float, stamp_ns: int) -> float:
+        """The heading predicted from the last one and the commanded turn rate, corrected by
+        ``heading_gain`` of the measurement's difference. A detector whose estimate sticks
+        to a few bins at some place (or lags) otherwise makes the robot swing from side
+        to side; the turn the controller itself commanded is known."""
+        s = self.settings
+        gain = s.heading_gain
+        dt = (stamp_ns - t.heading_stamp) * 1e-9 if t.heading_stamp is not None else math.inf
+        if gain >= 1.0 or t.heading_est is None or not 0.0 < dt <= 1.0:
+            estimate = measured
+        else:
+            w = t.last_cmd[1] if t.last_cmd_stamp is not None else 0.0
+            predicted = t.heading_est + s.image_yaw_sign * w * dt
+            estimate = wrap_angle(predicted + gain * wrap_angle(measured - predicted))
+        t.heading_est, t.heading_stamp = estimate, stamp_ns
+        return estimate
 
     def _stalled(self, t: Target, distance_px: float, stamp_ns: int) -> list:
         """Fail as stuck when commanding has not brought the robot ``stall_px`` closer for
@@ -610,6 +651,9 @@ class Controller:
             return self._finish("failed", t.last_stamp, "lost")
         return None
 
+
+GOAL_DETECTION_AGE_NS = 500_000_000  # a detection this much older than a goal is not acted on
+K_DETECTION = "detection"  # the key argument when a stored detection is handled again
 
 KEEP_GOAL_REGION = 0.5  # the eroded goal region must keep this share of the stored one
 

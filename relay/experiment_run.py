@@ -89,6 +89,7 @@ class Settings:
     json: Path | None = None
     record: Path | None = None  # Rerun recording of the protocol (relay run viz --save)
     install_jobs: int | None = None  # cameras installed at once (None: one per core, <= 4)
+    detector_args: tuple[str, ...] = ()  # extra flags of `relay run detector`
     controller_args: tuple[str, ...] = ()  # extra flags of `relay run controller`
     planner_args: tuple[str, ...] = ()  # extra flags of `relay run planner`
 
@@ -591,7 +592,7 @@ class Experiment:
             for i, shard in enumerate(shards):
                 stack.start(f"detector-{i}" if len(shards) > 1 else "detector", "run",
                             "detector", *net, "--model-dir", str(s.dir / "models"),
-                            "--threads", "1", "--cameras", *shard)
+                            "--threads", "1", "--cameras", *shard, *s.detector_args)
             for shard in shards:
                 self._wait_subscribed(bus, stack, keys.frame(shard[0]), "detector", 120.0)
             graph_dir = s.dir / "graph"
@@ -798,6 +799,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a traversal with no outcome after this long stops the run (wall s)")
     p.add_argument("--step-timeout-s", type=float, default=5.0,
                    help="the simulator's longest lockstep wait for the pipeline (wall s)")
+    p.add_argument("--detector-args", default="", metavar="FLAGS",
+                   help="extra flags for the detectors, e.g. \"--heading-track\"")
     p.add_argument("--controller-args", default="", metavar="FLAGS",
                    help="extra flags for the controllers, e.g. \"--braking-decel 0\" (see "
                         "relay run controller --help)")
@@ -818,6 +821,7 @@ def main(argv: list[str] | None = None) -> int:
         walk_frames=args.walk_frames, graph_wall_s=args.graph_wall_s,
         traversal_wall_s=args.traversal_wall_s, step_timeout_s=args.step_timeout_s,
         csv=args.csv, json=args.json, record=args.record, install_jobs=args.install_jobs,
+        detector_args=tuple(shlex.split(args.detector_args)),
         controller_args=tuple(shlex.split(args.controller_args)),
         planner_args=tuple(shlex.split(args.planner_args)))
     previous = None

@@ -74,8 +74,43 @@ def test_goal_publishes_driving(mask_dir):
         [(K.status(ROBOT), "driving", "7", "g1")]
 
 
-def test_seen_detection_gives_pd_command_with_detection_stamp(mask_dir):
+def test_heading_is_predicted_from_the_commanded_turn_and_corrected_by_detections(mask_dir):
+    """A detector stuck at heading 0 while the controller commands a turn: the heading it
+    steers by moves with the commanded turn rate, pulled back by heading_gain of the
+    difference; after a gap of more than 1 s the detection is taken as it is."""
+    h = make(mask_dir, heading_gain=0.4)
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    [(_, first)] = h.send(K.detection("7"), det("7", 1.0, (40.0, 20.0), heading=0.0))
+    assert h.operator.target.heading_est == 0.0 and first.w != 0.0
+    h.send(K.detection("7"), det("7", 1.1, (40.0, 20.0), heading=0.0))
+    predicted = -1 * first.w * 0.1  # image_yaw_sign -1: w > 0 turns the image heading down
+    assert h.operator.target.heading_est == pytest.approx(0.6 * predicted)
+    h.send(K.detection("7"), det("7", 2.5, (40.0, 20.0), heading=0.3))
+    assert h.operator.target.heading_est == pytest.approx(0.3)
+    with pytest.raises(config.ConfigError, match="heading_gain"):
+        make(mask_dir, heading_gain=0.0)
+
+
+def test_a_goal_is_answered_at_once_from_the_detection_that_came_before_it(mask_dir):
+    """A handover: the next camera's detection reaches the controller just before the
+    planner's goal for that camera. The goal is acted on with it, without waiting a frame;
+    a detection older than half a second is not used."""
     h = make(mask_dir)
+    h.send(K.detection("8"), det("8", 2.0, (40.0, 20.0)))
+    out = h.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="8", u=40, v=100, goal_id="g1#0.1",
+                                     stamp_ns=2 * S, through=True))
+    assert [m.state for m in of(out, Status)] == ["driving"]
+    [cmd] = of(out, CmdVel)
+    assert cmd.cam == "8" and cmd.stamp_ns == 2 * S
+    stale = make(mask_dir)
+    stale.send(K.detection("8"), det("8", 1.0, (40.0, 20.0)))
+    late = stale.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="8", u=40, v=100, goal_id="g1",
+                                          stamp_ns=2 * S))
+    assert of(late, CmdVel) == []
+
+
+def test_seen_detection_gives_pd_command_with_detection_stamp(mask_dir):
+    h = make(mask_dir, heading_gain=1.0)  # the detected heading as it is (no filter)
     h.send(K.goal(ROBOT), goal("7", 40, 100))
     # Robot at (40, 20) facing +u; the goal is straight down the image (v+), so the desired
     # heading is +pi/2, the error +pi/2 and w = image_yaw_sign * PD(e) < 0 for a camera
@@ -336,7 +371,8 @@ def test_heading_from_motion_when_detector_has_none(mask_dir):
 def test_heading_from_motion_overrides_a_detector_that_disagrees(mask_dir):
     """Driving straight down the image (+v) while the detector says it faces up (-v, a
     front/back confusion): after the motion window, the controller steers by the motion."""
-    h = make(mask_dir, motion_window_s=0.5, motion_min_px=3.0, motion_override_deg=45.0)
+    h = make(mask_dir, motion_window_s=0.5, motion_min_px=3.0, motion_override_deg=45.0,
+             heading_gain=1.0)
     h.send(K.goal(ROBOT), goal("7", 40, 110))
     ref = HeadingController(h.operator.settings.controller_settings())
     fld = make_field("geodesic", open_mask(), (40, 110))
