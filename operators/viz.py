@@ -363,6 +363,12 @@ class Viz:
 
     def on_goal(self, key: str, goal: Goal) -> None:
         self._advance(goal.stamp_ns)
+        assert self.recorder is not None
+        if not goal.cam:  # the planner stopping every controller: no target to draw
+            self.plan_cams = ()
+            self._retarget({}, goal.stamp_ns)
+            self.recorder.text(goal.stamp_ns, f"{goal.robot}: stop ({goal.goal_id})")
+            return
         self.plan_cams = (goal.cam,)
         self._retarget({goal.cam: ((goal.u, goal.v), f"goal {goal.goal_id}".strip())},
                        goal.stamp_ns)

@@ -164,9 +164,12 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 #: The main job's experiment: the default building, one destination cycle, an install
-#: short enough for a fresh machine (see README, "The paper's experiment").
+#: short enough for a fresh machine (see README, "The paper's experiment"). Training is
+#: bounded by steps, not by CPU seconds, so the detectors do not depend on the machine's
+#: load (a loaded machine gets fewer steps per CPU second); the seconds are a backstop.
 DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "150",
-                   "--collect", "walk_frames=1200", "--train", "max_seconds=20")
+                   "--collect", "walk_frames=1200", "--train", "max_steps=300",
+                   "--train", "max_seconds=120")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -624,14 +624,16 @@ class Experiment:
                 s.record.parent.mkdir(parents=True, exist_ok=True)
                 stack.start("viz", "run", "viz", *net, "--save", str(s.record),
                             "--mask-dir", str(s.dir / "masks"), "--image-hz", "5")
-                self._wait_subscribed(bus, stack, keys.plan(ROBOT), "viz", 60.0)
+                self._wait_ready(bus, keys, stack, "viz", 60.0)
             stack.start("controller", "run", "controller", *net, "--robot", ROBOT,
                         "--cam", *self.cameras, "--mask-dir", str(s.dir / "masks"),
                         "--linear-speed", str(self.world.scenario.robot.max_linear),
                         "--no-follow-plans", *s.controller_args)
             stack.start("planner", "run", "planner", *net, "--robot", ROBOT, *s.planner_args)
-            self._wait_subscribed(bus, stack, keys.traverse(ROBOT), "planner", 60.0)
-            self._wait_subscribed(bus, stack, keys.goal(ROBOT), "controller", 60.0)
+            # Ready, not merely subscribed: the viewer subscribes to goals too, so a goal
+            # subscriber alone does not mean the controller is listening yet.
+            self._wait_ready(bus, keys, stack, "planner", 60.0)
+            self._wait_ready(bus, keys, stack, "controller", 60.0)
             t4 = time.perf_counter()
             runner = BusRunner(bus, keys, self.world, masks, watch, ROBOT,
                                s.traversal_wall_s, self.say)
@@ -665,6 +667,17 @@ class Experiment:
             stack.check()
             if time.monotonic() > deadline:
                 raise RunError(f"{what} did not subscribe to {key} within {timeout_s:g} s")
+
+    def _wait_ready(self, bus: Any, keys: Any, stack: Stack, role: str,
+                    timeout_s: float) -> None:
+        """Until an operator of ``role`` answers on its stats key, which the runner serves
+        after every subscription of the operator is declared."""
+        deadline = time.monotonic() + timeout_s
+        while not bus.query(keys.stats(role), timeout_s=1.0):
+            stack.check()
+            if time.monotonic() > deadline:
+                raise RunError(f"the {role} was not ready within {timeout_s:g} s")
+            time.sleep(0.2)
 
     def _graph_valid(self, inputs: dict[str, Any]) -> bool:
         from relay.messages import CameraGraph, DecodeError

@@ -439,3 +439,21 @@ def test_a_goal_draws_its_field_and_a_new_plan_elsewhere_clears_it(tmp_path):
     texts = log_texts(ent)
     assert "tb2: goal g7 (140, 100) in camera A" in texts
     assert any("no field to draw for target (100, 50)" in t for t in texts)
+
+
+def test_a_stop_goal_for_no_camera_clears_the_targets(tmp_path):
+    """The planner stops every controller with a Goal for camera '': no target is drawn,
+    the previous one is cleared and the log says so (no handler error)."""
+    save_mask(tmp_path / "A.png", open_mask(), {"cam": "A", "prompt": [20, 20],
+                                                 "backend": "test"})
+    recorder = viz.Recorder(viz.SinkSpec(), memory=True)
+    op = Viz(config.load(VizSettings, mask_dir=str(tmp_path)), recorder)
+    h = OperatorHarness(op)
+    h.send(K.goal("tb2"), m.Goal("tb2", "A", 140.0, 100.0, "g7", 2 * S))
+    h.send(K.goal("tb2"), m.Goal("tb2", "", 0.0, 0.0, "g7#stop", 3 * S))
+    assert h.ctx.stats.total("handler_errors") == 0
+    path = tmp_path / "stop.rrd"
+    path.write_bytes(recorder.drain_rrd())
+    ent = read_rrd(path)
+    assert stamps(ent["/cams/A/target"]) == [2 * S, 3 * S]  # drawn, then cleared
+    assert "tb2: stop (g7#stop)" in log_texts(ent)
