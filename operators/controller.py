@@ -244,6 +244,7 @@ class Target:
     track: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
     last_cmd: tuple[float, float] = (0.0, 0.0)  # (v, w) of the last steering command
     last_cmd_stamp: int | None = None  # detection stamp it answered
+    sent_w: float = 0.0  # w (rad/s) of the last command sent: steering, coasting or stop
     heading_est: float | None = None  # filtered image heading (rad), see _filtered_heading
     heading_stamp: int | None = None  # detection stamp of heading_est
 
@@ -353,6 +354,8 @@ class Controller:
 
     def _cmd(self, v: float, w: float, stamp_ns: int, cam: str):
         self.seq += 1
+        if self.target is not None:
+            self.target.sent_w = w
         return self.ctx.keys.cmd_vel(self.settings.robot), CmdVel(
             robot=self.settings.robot, v=v, w=w, stamp_ns=stamp_ns, seq=self.seq, cam=cam)
 
@@ -576,9 +579,8 @@ class Controller:
         dt = (stamp_ns - t.heading_stamp) * 1e-9 if t.heading_stamp is not None else math.inf
         if gain >= 1.0 or t.heading_est is None or not 0.0 < dt <= 1.0:
             estimate = measured
-        else:
-            w = t.last_cmd[1] if t.last_cmd_stamp is not None else 0.0
-            predicted = t.heading_est + s.image_yaw_sign * w * dt
+        else:  # the turn rate last sent: a steering command, a coast's repeat or a stop
+            predicted = t.heading_est + s.image_yaw_sign * t.sent_w * dt
             estimate = wrap_angle(predicted + gain * wrap_angle(measured - predicted))
         t.heading_est, t.heading_stamp = estimate, stamp_ns
         return estimate

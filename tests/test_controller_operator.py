@@ -87,6 +87,13 @@ def test_heading_is_predicted_from_the_commanded_turn_and_corrected_by_detection
     assert h.operator.target.heading_est == pytest.approx(0.6 * predicted)
     h.send(K.detection("7"), det("7", 2.5, (40.0, 20.0), heading=0.3))
     assert h.operator.target.heading_est == pytest.approx(0.3)
+    # Missed frames: the robot coasts on the last command for coast_s, then is stopped
+    # (w = 0), so nothing more is predicted; the estimate moves 0.4 of the way to 0.5.
+    for k in range(1, 6):
+        h.send(K.detection("7"), det("7", 2.5 + 0.1 * k))
+    assert h.operator.target.sent_w == 0.0
+    h.send(K.detection("7"), det("7", 3.1, (40.0, 20.0), heading=0.5))
+    assert h.operator.target.heading_est == pytest.approx(0.3 + 0.4 * 0.2)
     with pytest.raises(config.ConfigError, match="heading_gain"):
         make(mask_dir, heading_gain=0.0)
 
