@@ -470,7 +470,7 @@ class Controller:
         t = self.target
         if (det is not None and t is not None and t.cam == goal.cam and t.goal_id == goal.goal_id
                 and det.stamp_ns >= goal.stamp_ns - GOAL_DETECTION_AGE_NS):
-            out += self.on_detection(K_DETECTION, det) or []
+            out += self.on_detection(self.ctx.keys.detection(goal.cam), det) or []
         return out
 
     def on_plan(self, key: str, plan: Plan):
@@ -655,7 +655,6 @@ class Controller:
 
 
 GOAL_DETECTION_AGE_NS = 500_000_000  # a detection this much older than a goal is not acted on
-K_DETECTION = "detection"  # the key argument when a stored detection is handled again
 
 KEEP_GOAL_REGION = 0.5  # the eroded goal region must keep this share of the stored one
 
