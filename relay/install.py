@@ -576,6 +576,7 @@ class Installer:
             save_checkpoint,
         )
         from relay.detector.train import (
+            POSITION_VERSION,
             background_image,
             position_data,
             train_position,
@@ -583,7 +584,7 @@ class Installer:
         )
 
         settings = dataclasses.asdict(self.train)
-        inputs = {first: data.entry(first)["outputs"]}
+        inputs = {first: data.entry(first)["outputs"], "position_version": POSITION_VERSION}
         if self.is_done(data, "position", settings, inputs,
                         lambda: checkpoint_output(data.position_path, data.cam)):
             return

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -19,6 +20,7 @@ from relay.detector.model import (
     load_checkpoint,
     mask_crop,
     orientation_crop,
+    refiner_crop,
     save_checkpoint,
 )
 
@@ -163,3 +165,33 @@ def test_background_shape_is_checked_and_mirror_average_is_a_valid_heading() -> 
     # The mirrored crop's heading is the mirror of the crop's: a -> pi - a.
     assert -math.pi <= a <= math.pi
     assert abs(math.remainder(b - (math.pi - a), 2 * math.pi)) < 1e-5
+
+
+def test_refiner_sees_the_robot_on_grey_whatever_the_floor() -> None:
+    """The same robot on two floors: the refiner's masked crops agree (it cannot learn "the
+    centre is by that tile"); unmasked they differ."""
+    crops = {}
+    for mask in (True, False):
+        cfg = DetectorConfig(refine_mask=mask)
+        out = []
+        for seed in (1, 2):
+            floor = np.random.default_rng(seed).integers(40, 200, (480, 640, 3), np.uint8)
+            floor = cv2.GaussianBlur(floor, (0, 0), 2.0)  # a textured floor
+            frame = floor.copy()
+            cv2.circle(frame, (300, 200), 18, (250, 250, 250), -1)
+            cv2.circle(frame, (306, 200), 6, (20, 60, 230), -1)
+            out.append(refiner_crop(frame, floor, 301.5, 198.0, 64.0, cfg).astype(int))
+        crops[mask] = out
+    inside = np.zeros((64, 64), bool)
+    inside[8:-8, 8:-8] = True
+    masked = np.abs(crops[True][0] - crops[True][1]).max(2)
+    plain = np.abs(crops[False][0] - crops[False][1]).max(2)
+    assert np.median(masked[inside]) == 0 and np.percentile(masked[inside], 90) <= 2
+    assert np.median(plain[inside]) > 3
+
+
+def test_config_of_an_older_checkpoint_keeps_its_unmasked_refiner() -> None:
+    d = DetectorConfig().to_dict()
+    assert d["refine_mask"] is True
+    del d["refine_mask"]
+    assert DetectorConfig.from_dict(d).refine_mask is False

@@ -23,6 +23,7 @@ from relay.detector.collect import (
     load_kind,
     pack_jpegs,
     save_chunk,
+    spin_locations,
 )
 from relay.detector.labels import headings_from_track, wrap_angle
 from relay.detector.model import (
@@ -292,6 +293,46 @@ def test_pasted_robots_are_labelled_where_they_were_pasted(world: World, spin_di
     both = position_data(spin_dir, 0.2, paste_frames=12)
     assert len(both.frames) == len(data.frames) + 12
     assert both.val.sum() == data.val.sum()  # the held-out frames stay real
+
+
+def test_pasted_robots_come_from_the_spin_nearest_in_row(spin_dir) -> None:
+    """A robot pasted into a spin's row is cut from that spin: its box has that spin's shape
+    (a far robot is seen down its side, its box taller than wide; a near one from above)."""
+    data = position_data(spin_dir, 0.2)
+    bg = background_image(spin_dir)
+    lab = np.isfinite(data.centers[:, 0])
+    rows = data.centers[lab, 1]
+    aspect = (data.boxes[lab, 3] - data.boxes[lab, 1]) / (data.boxes[lab, 2] - data.boxes[lab, 0])
+    spin_rows = np.unique(np.round(rows, -1))
+    assert np.ptp(spin_rows) > 100  # the spins are near and far
+    add = pasted_frames(data, bg, 60, np.random.default_rng(8), row_scale=2.0)
+    assert add is not None
+    checked = 0
+    for c, box in zip(add.centers, add.boxes, strict=True):
+        near = np.abs(rows - c[1]) < 4
+        if not near.any():
+            continue
+        a = (box[3] - box[1]) / (box[2] - box[0])
+        assert abs(a / np.median(aspect[near]) - 1) < 0.15, (c, a, np.median(aspect[near]))
+        checked += 1
+    assert checked >= 3
+
+
+def test_spins_cover_the_far_floor(world: World) -> None:
+    """Spins are spread in robot sizes, not pixels: every camera gets one where the robot
+    looks small (far floor), not only ones spread over the near floor's many pixels."""
+    robot = world.scenario.robot
+    for cam in ("5", "7", "8"):
+        pts = world.viewable_positions(cam, margin_px=8.0)
+
+        def height(xy: np.ndarray, cam: str = cam) -> np.ndarray:
+            return np.array([world.pixel_of(cam, x, y, robot.base_height, occluded_ok=True)[1]
+                             - world.pixel_of(cam, x, y, robot.mast_height, occluded_ok=True)[1]
+                             for x, y in xy])
+
+        spins = spin_locations(world, cam, 5, np.random.default_rng([0, 11]))
+        assert len(spins) == 5
+        assert height(spins).min() <= np.percentile(height(pts), 10), cam
 
 
 class _ScoreByBrightness:

@@ -177,25 +177,36 @@ def jpeg_roundtrip(frame: np.ndarray, quality: int) -> np.ndarray:
 def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 2) floor points (m) whose pixels are spread over the camera's viewable floor.
 
-    Farthest-point sampling in pixel space, starting from the point nearest the median
-    pixel, so the spins cover near and far (large and small robot) parts of the view.
+    Farthest-point sampling, starting from the point nearest the median pixel, with pixel
+    distances counted in robot sizes (the robot's image height at the two points): the
+    robot looks alike within about its own size, so this spreads the spins over how it
+    looks, near and far, instead of over pixels (which would leave the far floor, where
+    the robot is small and looks down its side, to a single spin or none).
     """
     pts = world.viewable_positions(cam, margin_px=8.0)
     if len(pts) < n:
         raise RuntimeError(f"camera {cam}: only {len(pts)} viewable floor points")
-    z = world.scenario.robot.base_height
-    uv = np.array([world.pixel_of(cam, x, y, z, occluded_ok=True) for x, y in pts], float)
+    robot = world.scenario.robot
+    uv = np.array([world.pixel_of(cam, x, y, robot.base_height, occluded_ok=True)
+                   for x, y in pts], float)
+    top = np.array([world.pixel_of(cam, x, y, robot.mast_height, occluded_ok=True)
+                    for x, y in pts], float)
+    size = np.maximum(np.linalg.norm(uv - top, axis=1), 1.0)
     # Drop the most extreme 3 % so the spin stays fully in view with actuation drift.
     keep = np.linalg.norm(uv - np.median(uv, 0), axis=1)
     keep = keep <= np.quantile(keep, 0.97)
-    pts, uv = pts[keep], uv[keep]
+    pts, uv, size = pts[keep], uv[keep], size[keep]
     first = int(np.argmin(np.linalg.norm(uv - np.median(uv, 0), axis=1)))
     chosen = [first]
-    d = np.linalg.norm(uv - uv[first], axis=1)
+
+    def dist(k: int) -> np.ndarray:
+        return np.linalg.norm(uv - uv[k], axis=1) * 2.0 / (size + size[k])
+
+    d = dist(first)
     for _ in range(n - 1):
         k = int(np.argmax(d + rng.uniform(0, 1e-3, len(d))))
         chosen.append(k)
-        d = np.minimum(d, np.linalg.norm(uv - uv[k], axis=1))
+        d = np.minimum(d, dist(k))
     return pts[chosen]
 
 

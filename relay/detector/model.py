@@ -8,7 +8,8 @@ Three small CNNs, trained per camera from scratch (no downloaded weights):
    It finds the robot; it is not precise.
 2. :class:`CropNet` as a refiner, on a ``crop x crop`` (64x64) full-resolution crop around
    the coarse box, scale-normalised: the centre and box to about a pixel, and an
-   objectness logit that rejects false peaks.
+   objectness logit that rejects false peaks. It sees the robot on grey, as the
+   orientation estimator does (below).
 3. :class:`CropNet` as orientation estimator on the refined box crop: image heading as
    ``n_bins`` (36) bin classification plus a per-bin residual, after Ruiz et al.,
    "Fine-grained head pose estimation without keypoints" (HopeNet), with circular bins.
@@ -73,6 +74,9 @@ class DetectorConfig:
     min_score: float = 0.0  # score (peak * objectness) below this -> not seen; set per
     # camera by the install above what its frames without the robot score (a doorway, a
     # chair that looks like the robot to an under-trained detector)
+    refine_mask: bool = True  # the refiner, too, sees the robot on grey: spins show it at
+    # five places, and a refiner that sees the floor learns "the centre is by that tile"
+    # there and is off by a few px elsewhere. False in checkpoints from before the field.
     orient_mask: bool = True  # orientation sees the robot on grey (background subtracted)
     orient_mirror: bool = True  # average the heading of the crop and of its mirror image
     mask_lo: float = 6.0  # grey levels of |frame - background| where the mask starts ...
@@ -107,6 +111,7 @@ class DetectorConfig:
         if unknown:
             raise DetectorError(f"config: unknown fields {sorted(unknown)}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        kw.setdefault("refine_mask", False)  # what checkpoints before the field did
         try:
             cfg = cls(**kw)
         except TypeError as e:
@@ -261,6 +266,15 @@ def orientation_crop(frame: np.ndarray, background: np.ndarray | None, cu: float
     return crop
 
 
+def refiner_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
+                 side: float, cfg: DetectorConfig) -> np.ndarray:
+    """The refiner's input crop (masked when the config says so)."""
+    crop = crop_square(frame, cu, cv_, side, cfg.crop)
+    if cfg.refine_mask and background is not None:
+        crop = mask_crop(crop, crop_square(background, cu, cv_, side, cfg.crop), cfg)
+    return crop
+
+
 def bin_centres(n_bins: int) -> np.ndarray:
     """Bin centre angles (rad) for bins of width 2 pi / n covering [-pi, pi)."""
     w = 2 * math.pi / n_bins
@@ -354,7 +368,9 @@ class Detector:
         if peak < cfg.heat_threshold:
             return DetectorOutput(False, score=peak, extra={"peak": peak})
         cu, cv_, side = crop_window(box0, cfg.coarse_margin, cfg.crop_pad)
-        crop = crop_square(frame, cu, cv_, side, cfg.crop)
+        bg = self.model.background_image()
+        bg = bg if bg.any() else None
+        crop = refiner_crop(frame, bg, cu, cv_, side, cfg)
         r = self.model.refiner(to_tensor(crop)[None])[0].numpy()
         obj = 1.0 / (1.0 + math.exp(-float(r[6])))
         score = peak * obj
@@ -368,8 +384,7 @@ class Detector:
         extra: dict[str, float] = {}
         if with_heading:
             ou, ov, oside = crop_window(bbox, cfg.orient_margin, cfg.crop_pad)
-            bg = self.model.background_image()
-            ocrop = orientation_crop(frame, bg if bg.any() else None, ou, ov, oside, cfg)
+            ocrop = orientation_crop(frame, bg, ou, ov, oside, cfg)
             est = self.heading_estimate(ocrop)
             heading = est.heading
             extra = {"opposite_mass": est.opposite_mass, "heading_crop": est.crop,

@@ -67,6 +67,7 @@ from relay.detector.model import (
     downscale,
     mask_crop,
     orientation_crop,
+    refiner_crop,
     save_checkpoint,
     to_tensor,
 )
@@ -293,18 +294,26 @@ def paste(base: np.ndarray, cut: Cutout, center: np.ndarray, scale: float,
 
 
 def pasted_frames(data: PositionData, background: np.ndarray, n: int,
-                  rng: np.random.Generator, every: int = 3) -> PositionData | None:
+                  rng: np.random.Generator, every: int = 3, row_scale: float = 30.0
+                  ) -> PositionData | None:
     """``n`` training frames (val False): a robot cut from a training spin frame (every
     ``every``-th) pasted on a robot-free frame (a negative, else the empty scene) at a
     random place whose row gives the size (:func:`size_by_row`), from half the smallest
     size the spins show down the view to the bottom of the frame, fully inside it.
-    Fewer where the robot fits few places; None when no robot can be cut out or placed."""
+
+    The cutout is drawn with weight exp(-|row difference| / ``row_scale`` px) from the
+    spins: a robot seen from another row is seen at another angle, and its centre (on the
+    base, near the bottom of a far robot's box and near the middle of a near one's) sits
+    elsewhere in its box; a near robot shrunk into a far row would teach a centre several
+    px too high. Fewer frames where the robot fits few places; None when no robot can be
+    cut out or placed."""
     h, w = background.shape[:2]
     lab = np.nonzero(~data.val & np.isfinite(data.centers[:, 0]))[0][::every]
     cuts = [c for i in lab if (c := robot_cutout(data.frames[i], background, data.boxes[i],
                                                  data.centers[i])) is not None]
     if not cuts:
         return None
+    cut_rows = np.array([c.v for c in cuts])
     negs = np.nonzero(~np.isfinite(data.centers[:, 0]))[0]
     fit = size_by_row(data)
     sizes = np.sqrt(np.prod(data.boxes[lab, 2:] - data.boxes[lab, :2], axis=1))
@@ -315,23 +324,22 @@ def pasted_frames(data: PositionData, background: np.ndarray, n: int,
         v_top = 0.0
     v_top = min(v_top, h - 1.0)
     frames, centers, boxes = [], [], []
-    for _ in range(20 * n):  # bounded: a robot as large as the frame fits nowhere
+    for _ in range(50 * n):  # bounded: a robot as large as the frame fits nowhere
         if len(frames) >= n:
             break
-        cut = cuts[rng.integers(len(cuts))]
-        for _ in range(50):
-            c = np.array([rng.uniform(0, w), rng.uniform(v_top, h)])
-            if fit is not None:
-                scale = (fit[0] * c[1] + fit[1]) / (fit[0] * cut.v + fit[1])
-            else:
-                scale = math.exp(rng.normal(0, 0.2))
-            if not 0.35 <= scale <= 1.3:  # far from the source size: blur / too few px
-                continue
-            box = np.r_[c + scale * (cut.box[:2] - cut.center),
-                        c + scale * (cut.box[2:] - cut.center)]
-            if box[0] >= 1 and box[1] >= 1 and box[2] <= w - 2 and box[3] <= h - 2:
-                break
+        c = np.array([rng.uniform(0, w), rng.uniform(v_top, h)])
+        d = np.abs(cut_rows - c[1])
+        p = np.exp(-(d - d.min()) / row_scale)
+        cut = cuts[rng.choice(len(cuts), p=p / p.sum())]
+        if fit is not None:
+            scale = (fit[0] * c[1] + fit[1]) / (fit[0] * cut.v + fit[1])
         else:
+            scale = math.exp(rng.normal(0, 0.2))
+        if not 0.35 <= scale <= 1.3:  # far from the source size: blur / too few px
+            continue
+        box = np.r_[c + scale * (cut.box[:2] - cut.center),
+                    c + scale * (cut.box[2:] - cut.center)]
+        if not (box[0] >= 1 and box[1] >= 1 and box[2] <= w - 2 and box[3] <= h - 2):
             continue
         base = data.frames[negs[rng.integers(len(negs))]] if negs.size else background
         f, box = paste(base, cut, c, scale, float(rng.uniform(0.9, 1.1)))
@@ -619,9 +627,11 @@ def evaluate_position(model: DetectorModel, data: PositionData, idx: np.ndarray,
 # -- refiner ---------------------------------------------------------------------------------------
 
 def _refiner_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig,
-                   rng: np.random.Generator, augment: bool, jitter: float = 0.12
+                   rng: np.random.Generator, augment: bool, jitter: float = 0.12,
+                   background: np.ndarray | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Crops around (jittered) boxes: targets centre + box (crop-normalised), objectness."""
+    """Crops around (jittered) boxes: targets centre + box (crop-normalised), objectness.
+    The crops are masked by ``background`` (the empty scene) when the config says so."""
     n = cfg.crop
     imgs = np.empty((len(idx), n, n, 3), np.uint8)
     tgt = np.zeros((len(idx), 6), np.float32)
@@ -647,7 +657,7 @@ def _refiner_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig,
                 cu, cv_ = rng.uniform(0, f.shape[1]), rng.uniform(0, f.shape[0])
                 if not has or np.hypot(cu - data.centers[i, 0], cv_ - data.centers[i, 1]) > side:
                     break
-        crop = crop_square(f, cu, cv_, side, n)
+        crop = refiner_crop(f, background, cu, cv_, side, cfg)
         flip = augment and rng.random() < 0.5
         if flip:
             crop = crop[:, ::-1]
@@ -676,18 +686,25 @@ def _refiner_loss(out: torch.Tensor, tgt: torch.Tensor, obj: torch.Tensor) -> to
 
 def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
                   cb: Callback | None = None) -> dict[str, float]:
-    """Train model.refiner on crops from spin and negative frames."""
+    """Train model.refiner on crops from spin and negative frames (masked by the model's
+    background when the config says so: set it first)."""
     cfg = model.cfg
+    bg = model.background_image()
+    bg = bg if bg.any() else None
+    if cfg.refine_mask and bg is None:
+        raise ValueError("train_refiner: refine_mask needs the model's background set first")
     rng = np.random.default_rng([s.seed, 31])
     torch.manual_seed(s.seed + 1)
     tr = np.nonzero(~data.val)[0]
     vrng = np.random.default_rng([s.seed, 32])
     val = np.nonzero(data.val)[0]
     # A fixed, jittered validation batch (same crops at every evaluation).
-    vx, vt, vo = _refiner_batch(data, val, cfg, vrng, augment=True, jitter=0.08)
+    vx, vt, vo = _refiner_batch(data, val, cfg, vrng, augment=True, jitter=0.08,
+                                background=bg)
 
     def step_fn(_step: int) -> torch.Tensor:
-        x, t, o = _refiner_batch(data, rng.choice(tr, s.batch), cfg, rng, True)
+        x, t, o = _refiner_batch(data, rng.choice(tr, s.batch), cfg, rng, True,
+                                 background=bg)
         return _refiner_loss(model.refiner(x), t, o)
 
     def eval_fn() -> dict[str, float]:
@@ -840,6 +857,7 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
 
 NEG_MARGIN = 1.5  # the threshold sits this many times above the best empty-scene score ...
 POS_SHARE = 0.5  # ... but at most this share of the robot's low scores (2nd percentile)
+POSITION_VERSION = 2  # part of the position step's inputs: 2, the refiner's crop masked
 CALIBRATION_VERSION = 1  # part of the orientation step's inputs: a change re-calibrates
 
 
