@@ -569,6 +569,8 @@ class Installer:
         return self.position_only(data)
 
     def position_step(self, data: CameraData, first: str) -> None:
+        import torch
+
         from relay.detector.model import (
             DetectorConfig,
             DetectorError,
@@ -596,6 +598,7 @@ class Installer:
         h, w = pdata.frames[0].shape[:2]
         try:
             cfg = DetectorConfig(frame_w=w, frame_h=h)
+            torch.manual_seed(self.train.seed)  # the starting weights: a repeatable install
             model = DetectorModel(cfg)
         except DetectorError as exc:
             raise InstallError(f"camera {data.cam}: {w}x{h} px frames: {exc}") from None

@@ -149,10 +149,29 @@ def test_short_orientation_training_beats_untrained() -> None:
 
     before = err()
     s = TrainSettings(max_steps=200, batch=32, eval_every=50, patience=10, max_seconds=40)
-    train_orientation(model, data, s, cb=lambda *_: None)
+    out = train_orientation(model, data, s, cb=lambda *_: None)
     model.eval()
     after = err()
     assert after < 15.0 and after < 0.3 * before, (before, after)
+    assert out["orientation_attempts"] == 1  # it learned: no second run
+
+
+def test_orientation_run_that_did_not_learn_is_restarted_and_installs_repeat() -> None:
+    """Three steps cannot learn headings: the run is started again from other weights (three
+    runs in all). The weights depend on the settings' seed only, not on what the process
+    drew before (two installs of the same data give the same estimator)."""
+    torch.set_num_threads(1)
+    data = _synthetic_orient(60, np.random.default_rng(0))
+    s = TrainSettings(max_steps=3, batch=8, eval_every=1, patience=10, max_seconds=40)
+    states = []
+    for k in range(2):
+        torch.manual_seed(100 + k)  # a different state of the global generator each time
+        model = DetectorModel(DetectorConfig())
+        out = train_orientation(model, data, s, cb=lambda *_: None)
+        assert out["orientation_attempts"] == 3
+        states.append(model.orientation.state_dict())
+    for name, v in states[0].items():
+        assert torch.equal(v, states[1][name]), name
 
 
 class _TruthDetector:

@@ -817,24 +817,32 @@ def _orient_loss(out: torch.Tensor, ang: torch.Tensor, n_bins: int) -> torch.Ten
                                      beta=0.05)
 
 
+ORIENT_FAILED_DEG = 30.0  # held-out median heading error above this: the run did not learn
+
+
+def _reinit(module: torch.nn.Module) -> None:
+    for m in module.modules():
+        if m is not module and hasattr(m, "reset_parameters"):
+            m.reset_parameters()  # convolutions, linear layers, batch norm (stats too)
+
+
 def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
-                      cb: Callback | None = None) -> dict[str, float]:
-    """Train model.orientation on walk crops with heading-from-motion labels."""
+                      cb: Callback | None = None, attempts: int = 3) -> dict[str, float]:
+    """Train model.orientation on walk crops with heading-from-motion labels.
+
+    The estimator starts from weights drawn from the seed, so an install is repeatable. A
+    few starts never leave the "every heading equally likely" plateau within the budget
+    (held-out median error near 90 deg); such a run is started again from other weights, up
+    to ``attempts`` runs in all, and the best run is kept.
+    """
     cfg = model.cfg
-    rng = np.random.default_rng([s.seed, 41])
-    torch.manual_seed(s.seed + 2)
     tr = np.nonzero(~data.val)[0]
     val = np.nonzero(data.val)[0]
     if not tr.size or not val.size:
         raise RuntimeError("orientation: need training and held-out labelled frames")
     context = _orient_context(data, cfg)
-    vx, va = _orient_batch(data, val, cfg, rng, augment=False, context=context)
-
-    def step_fn(_step: int) -> torch.Tensor:
-        x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
-                             math.radians(s.orient_rotate_deg), s.orient_squash,
-                             s.orient_blur)
-        return _orient_loss(model.orientation(x), a, cfg.n_bins)
+    vx, va = _orient_batch(data, val, cfg, np.random.default_rng([s.seed, 42]), augment=False,
+                           context=context)
 
     def eval_fn() -> dict[str, float]:
         pred = decode_heading(model.orientation(vx), cfg.n_bins).double()
@@ -843,8 +851,32 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
                 "val_heading_p95_deg": float(np.percentile(e, 95)),
                 "val_score": float(np.median(e) + 0.2 * np.percentile(e, 95))}
 
-    return _Loop("orientation", model.orientation.parameters(), s, cb).run(
-        model.orientation, step_fn, eval_fn, "val_score")
+    best: tuple[float, dict[str, torch.Tensor], dict[str, float]] | None = None
+    for attempt in range(attempts):
+        rng = np.random.default_rng([s.seed, 41, attempt])
+        torch.manual_seed(s.seed + 2 + 1000 * attempt)
+        _reinit(model.orientation)
+
+        def step_fn(_step: int, rng: np.random.Generator = rng) -> torch.Tensor:
+            x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
+                                 math.radians(s.orient_rotate_deg), s.orient_squash,
+                                 s.orient_blur)
+            return _orient_loss(model.orientation(x), a, cfg.n_bins)
+
+        out = _Loop("orientation", model.orientation.parameters(), s, cb).run(
+            model.orientation, step_fn, eval_fn, "val_score")
+        model.orientation.eval()
+        with torch.no_grad():
+            med = eval_fn()["val_heading_med_deg"]
+        out["orientation_attempts"] = attempt + 1
+        if best is None or out["orientation_best_val_score"] < best[0]:
+            state = {k: v.detach().clone() for k, v in model.orientation.state_dict().items()}
+            best = (out["orientation_best_val_score"], state, out)
+        if med <= ORIENT_FAILED_DEG:
+            break
+    assert best is not None
+    model.orientation.load_state_dict(best[1])
+    return {**best[2], "orientation_attempts": attempt + 1}
 
 
 # -- whole install ---------------------------------------------------------------------------------
@@ -911,6 +943,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     summary.update(collect_negatives(world, cam, root, collect))
     summary["collect_spins_s"] = round(time.perf_counter() - t0, 1)
     log(f"camera {cam}: spins + negatives in {summary['collect_spins_s']} s")
+    torch.manual_seed(train.seed)  # the starting weights: a repeatable install
     model = DetectorModel(cfg)
     background = background_image(root)
     model.set_background(background)
