@@ -257,22 +257,26 @@ def mask_crop(crop: np.ndarray, bg_crop: np.ndarray, cfg: DetectorConfig) -> np.
     return (f * m + 128.0 * (1.0 - m)).astype(np.uint8)
 
 
+def background_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
+                    side: float, cfg: DetectorConfig, masked: bool) -> np.ndarray:
+    """A ``cfg.crop`` square crop, with the robot on grey (:func:`mask_crop`) when ``masked``
+    and the empty scene is known."""
+    crop = crop_square(frame, cu, cv_, side, cfg.crop)
+    if masked and background is not None:
+        crop = mask_crop(crop, crop_square(background, cu, cv_, side, cfg.crop), cfg)
+    return crop
+
+
 def orientation_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
                      side: float, cfg: DetectorConfig) -> np.ndarray:
     """The orientation estimator's input crop (masked when the config says so)."""
-    crop = crop_square(frame, cu, cv_, side, cfg.crop)
-    if cfg.orient_mask and background is not None:
-        crop = mask_crop(crop, crop_square(background, cu, cv_, side, cfg.crop), cfg)
-    return crop
+    return background_crop(frame, background, cu, cv_, side, cfg, cfg.orient_mask)
 
 
 def refiner_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
                  side: float, cfg: DetectorConfig) -> np.ndarray:
     """The refiner's input crop (masked when the config says so)."""
-    crop = crop_square(frame, cu, cv_, side, cfg.crop)
-    if cfg.refine_mask and background is not None:
-        crop = mask_crop(crop, crop_square(background, cu, cv_, side, cfg.crop), cfg)
-    return crop
+    return background_crop(frame, background, cu, cv_, side, cfg, cfg.refine_mask)
 
 
 def bin_centres(n_bins: int) -> np.ndarray:
