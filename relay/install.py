@@ -627,6 +627,7 @@ class Installer:
             calibrate_min_score,
             orient_data,
             train_orientation,
+            train_with_spin_headings,
         )
 
         settings = dataclasses.asdict(self.train)
@@ -646,6 +647,10 @@ class Installer:
             self.bar("orientation", 0, self.train.max_steps)
             metrics = {**ck.metrics, **train_orientation(ck.model, odata, self.train,
                                                          self.bar)}
+            self.bar.end()
+            self.bar("orientation + spins", 0, max(self.train.max_steps // 2, 1))
+            metrics.update(train_with_spin_headings(ck.model, data.root, odata, self.train,
+                                                    self.bar))
         except RuntimeError as exc:  # too few heading labels for a training + held-out set
             reason = str(exc).removeprefix("orientation: ")
             raise InstallError(f"camera {data.cam}: orientation: {reason}: the position detector "
@@ -664,7 +669,8 @@ class Installer:
                     checkpoint_output(data.model_path, data.cam), _jsonable(metrics),
                     time.perf_counter() - t0)
         self.say(f"camera {data.cam}: orientation estimator trained on {len(odata.heading)} "
-                 f"heading labels in {time.perf_counter() - t0:.1f} s; score threshold "
+                 f"heading labels from the walk and {metrics['spin_heading_frames']} from the "
+                 f"spins in {time.perf_counter() - t0:.1f} s; score threshold "
                  f"{config.min_score:.3f} ({calibration['score_neg_false']} of "
                  f"{calibration['score_neg_n']} frames without the robot fired, best "
                  f"{calibration['score_neg_max']:.3f}; robot's 2nd percentile "

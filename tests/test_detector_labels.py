@@ -16,6 +16,8 @@ from relay.detector.labels import (
     label_document,
     load_labels,
     parse_labels,
+    spin_headings,
+    wrap_angle,
 )
 
 
@@ -189,3 +191,52 @@ def test_segment_headings_drop_outliers_and_split_runs() -> None:
         headings_from_segments(line, t, np.ones(n, bool), min_frames=2)
     with pytest.raises(ValueError, match="straight_mask"):
         headings_from_segments(line, t, np.ones(n - 1, bool))
+
+
+def _spin(j: np.ndarray, scale: float, rng: np.random.Generator, n: int = 380,
+          flips: float = 0.2, wild: float = 0.15) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Commanded yaw of three turns, the true image headings through the local map j (the
+    real turn ``scale`` times the commanded one) and noisy estimates of them: 12 deg of
+    noise, a share of front/back flips and a share of answers anywhere."""
+    yaw = np.linspace(0.0, 6 * math.pi, n)
+    d = np.c_[np.cos(scale * yaw + 0.3), np.sin(scale * yaw + 0.3)] @ j.T
+    true = np.arctan2(d[:, 1], d[:, 0])
+    est = true + rng.normal(0, math.radians(12), n)
+    r = rng.random(n)
+    est[r < flips] += math.pi
+    est[(r >= flips) & (r < flips + wild)] = rng.uniform(-math.pi, math.pi,
+                                                        ((r >= flips) & (r < flips + wild)).sum())
+    return yaw, true, np.asarray(wrap_angle(est))
+
+
+def test_spin_headings_fit_one_local_map_through_noise_and_flips() -> None:
+    rng = np.random.default_rng(0)
+    # The floor seen from above (a rotation), obliquely (foreshortened), and mirrored.
+    for j in (np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([[1.0, 0.3], [0.1, 0.35]]),
+              np.array([[1.0, 0.0], [0.2, -0.5]])):
+        yaw, true, est = _spin(j, 1.05, rng)
+        fit = spin_headings(est, yaw)
+        assert fit is not None
+        err = np.degrees(np.abs(wrap_angle(fit.labels - true)))
+        assert np.median(err) < 2.0 and np.percentile(err, 95) < 8.0, (j, err)
+        assert abs(fit.scale - 1.05) < 0.01
+        raw = np.degrees(np.abs(wrap_angle(est - true)))
+        assert np.percentile(err, 95) < 0.2 * np.percentile(raw, 95)  # far better than its input
+
+
+def test_spin_headings_refuse_what_fits_no_map() -> None:
+    rng = np.random.default_rng(1)
+    yaw = np.linspace(0.0, 6 * math.pi, 380)
+    assert spin_headings(rng.uniform(-math.pi, math.pi, 380), yaw) is None  # noise
+    assert spin_headings(np.full(380, np.nan), yaw) is None  # no answers
+    _, _, est = _spin(np.array([[1.0, 0.0], [0.0, 1e-3]]), 1.0, rng)  # degenerate: a line
+    assert spin_headings(est, yaw) is None
+
+
+def test_commanded_yaw_ramps_then_turns_at_the_rate() -> None:
+    from relay.detector.collect import commanded_yaw
+
+    t = np.array([0.0, 0.2, 0.375, 1.375])
+    y = commanded_yaw(t, 1.5, 4.0)  # ramp lasts 0.375 s
+    np.testing.assert_allclose(y, [0.0, 0.5 * 4.0 * 0.04, 0.5 * 1.5 * 0.375,
+                                   0.5 * 1.5 * 0.375 + 1.5])

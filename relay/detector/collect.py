@@ -210,6 +210,17 @@ def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np
     return pts[chosen]
 
 
+def commanded_yaw(t: np.ndarray, rate: float, accel: float) -> np.ndarray:
+    """Yaw (rad) turned by ``t`` s after a turn at ``rate`` rad/s was commanded from rest,
+    with the base's angular acceleration limit ``accel`` rad/s^2: what the install asked of
+    the robot during a spin (the base's real turn differs by some per cent; the spin
+    heading labels fit that scale, :func:`relay.detector.labels.spin_headings`)."""
+    t = np.asarray(t, np.float64)
+    t_ramp = rate / accel
+    return np.where(t < t_ramp, 0.5 * accel * t ** 2,
+                    0.5 * rate * t_ramp + rate * (t - t_ramp))
+
+
 def collect_spins(world: Any, cam: str, root: Path, s: CollectSettings,
                   progress: Progress | None = None, log: Callable[[str], None] | None = None
                   ) -> dict[str, Any]:
@@ -246,9 +257,11 @@ def collect_spins(world: Any, cam: str, root: Path, s: CollectSettings,
         # The person's labels: two boxes and two centre clicks; the rest interpolated.
         boxes = interpolate_boxes(first.bbox, last.bbox, n_frames)
         centers = interpolate_boxes(first.center, last.center, n_frames)
+        t = (np.array(stamps, np.float64) - stamps[0]) / 1e9
         save_chunk(path, **pack_jpegs(frames, q), stamp_ns=np.array(stamps, np.int64),
                    boxes=boxes.astype(np.float32), centers=centers.astype(np.float32),
-                   floor_xy=np.array([x, y], np.float32))
+                   floor_xy=np.array([x, y], np.float32),
+                   yaw_cmd=commanded_yaw(t, rate, accel).astype(np.float32))
         written += 1
         if progress:
             progress("spins", k + 1, len(locs))

@@ -34,6 +34,14 @@ are listed as ``"negatives": [file or index, ...]`` (optional).
 Heading from motion. While the robot drives straight, consecutive detected centres move
 along the robot's image-space heading; :func:`headings_from_track` turns a track of
 detections into heading labels (atan2(dv, du), radians, u right, v down).
+
+Heading of a spin. A walk crosses each place in few directions; a spin shows the robot at
+every heading at one place. The turn is known as commanded (up to the base's scale error),
+and at one image point the floor-to-image map is, locally, a linear map J of directions, so
+image heading = direction of J (cos yaw, sin yaw): three numbers per spin (J up to scale)
+and the turn's scale, fitted to a heading estimator's answers over the spin's frames
+(:func:`spin_headings`). Three full turns give hundreds of answers for four numbers, so the
+fit's labels are far better than the answers it was fitted to.
 """
 
 from __future__ import annotations
@@ -383,3 +391,67 @@ def _robust_line(p: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.nda
         sigma = 1.4826 * float(np.median(r[inl]))
         inl = r <= max(3.0 * sigma, 0.5)
     return d, inl
+
+
+TRUNCATE = math.radians(30)  # an estimate further than this from the fit is an outlier
+
+
+@dataclass(frozen=True)
+class SpinFit:
+    labels: np.ndarray  # (N,) rad, image heading of every frame of the spin
+    scale: float  # real turn / commanded turn
+    median_err_deg: float  # of the estimates the fit was made from, against the labels
+    inlier_share: float  # estimates within 30 deg of the labels
+    condition: float  # ratio of J's singular values (1: the floor seen from above)
+
+
+def spin_headings(estimates: np.ndarray, yaw: np.ndarray,
+                  scales: np.ndarray | None = None, min_inliers: float = 0.5,
+                  max_condition: float = 25.0) -> SpinFit | None:
+    """Image headings over a spin from noisy per-frame estimates (rad, NaN: none) and the
+    commanded yaw of each frame (rad, from the spin's start), or None when they do not fit
+    one local map (fewer than ``min_inliers`` of the estimates within 30 deg, or a
+    degenerate map). See the module docstring.
+
+    For each turn scale on a grid, J (2x2, up to scale) solves e_i x (J u_i) = 0 (u_i the
+    commanded direction, e_i the estimated one) by weighted least squares, reweighted
+    three times so that outliers and front/back flips (which satisfy the cross product too)
+    do not pull it; J's sign is the one most estimates agree with.
+    """
+    est = np.asarray(estimates, np.float64)
+    yaw = np.asarray(yaw, np.float64)
+    ok = np.isfinite(est)
+    if ok.sum() < 12:
+        return None
+    e = np.c_[np.cos(est[ok]), np.sin(est[ok])]
+
+    def fit(s: float) -> tuple[float, np.ndarray]:
+        u = np.c_[np.cos(s * yaw[ok]), np.sin(s * yaw[ok])]
+        a = np.c_[-e[:, 1:] * u, e[:, :1] * u]  # rows: coefficients of J11 J12 J21 J22
+        w = np.ones(len(a))
+        for _ in range(4):
+            j = np.linalg.svd(a * np.sqrt(w)[:, None], full_matrices=False)[2][-1]
+            p = u @ j.reshape(2, 2).T
+            axis = np.abs(np.arcsin(np.clip((p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]) / np.maximum(
+                np.linalg.norm(p, axis=1), 1e-12), -1, 1)))  # error mod pi
+            w = 1.0 / (1.0 + (axis / 0.15) ** 2)
+        jm = j.reshape(2, 2)
+        if np.sum(np.einsum("ij,ij->i", p, e)) < 0:
+            jm = -jm
+        err = np.abs(wrap_angle(np.arctan2(*(u @ jm.T)[:, ::-1].T) - est[ok]))
+        return float(np.mean(np.minimum(err, TRUNCATE) ** 2)), jm  # truncated quadratic
+
+    coarse = np.linspace(0.85, 1.15, 61) if scales is None else np.asarray(scales)
+    s = min(coarse, key=lambda x: fit(float(x))[0])
+    step = float(np.min(np.diff(coarse))) if len(coarse) > 1 else 0.0
+    s = min(np.linspace(s - step, s + step, 21), key=lambda x: fit(float(x))[0])
+    _cost, jm = fit(float(s))
+    sv = np.linalg.svd(jm, compute_uv=False)
+    cond = float(sv[0] / max(sv[1], 1e-12))
+    u_all = np.c_[np.cos(s * yaw), np.sin(s * yaw)] @ jm.T
+    labels = np.arctan2(u_all[:, 1], u_all[:, 0])
+    err = np.abs(wrap_angle(labels[ok] - est[ok]))
+    inliers = float(np.mean(err < TRUNCATE))
+    if inliers < min_inliers or cond > max_condition:
+        return None
+    return SpinFit(labels, float(s), math.degrees(float(np.median(err))), inliers, cond)

@@ -54,7 +54,7 @@ from relay.detector.collect import (
     load_kind,
     unpack_jpegs,
 )
-from relay.detector.labels import headings_from_segments, wrap_angle
+from relay.detector.labels import headings_from_segments, spin_headings, wrap_angle
 from relay.detector.model import (
     REFINE_OUT,
     Detector,
@@ -392,13 +392,16 @@ class JpegFrames(Sequence):
 
 
 def orient_data(root: Path, val_fraction: float, background: np.ndarray | None = None,
-                **label_kw: Any) -> OrientData:
-    """Walk chunks with heading labels from motion (frames without a label dropped).
+                spin_model: DetectorModel | None = None, **label_kw: Any) -> OrientData:
+    """Walk chunks with heading labels from motion (frames without a label dropped), and
+    with ``spin_model`` the spin frames too, labelled by :func:`spin_headings` fitted to
+    that model's answers (spins recorded with their commanded turn, ``yaw_cmd``).
 
     The held-out split is whole straight runs, spread over the walk (``val_fraction`` of
     the labelled frames): frames of one run share their label and look alike, so a split
-    inside a run would leak. Frames stay JPEG until used (:class:`JpegFrames`): training
-    reads each once (:func:`_orient_context`), and a long walk would not fit decoded.
+    inside a run would leak; of a spin, its last frames. Frames stay JPEG until used
+    (:class:`JpegFrames`): training reads each once (:func:`_orient_context`), and a long
+    walk would not fit decoded.
     """
     frames: JpegFrames = JpegFrames()
     boxes, heading, val = [], [], []
@@ -414,9 +417,37 @@ def orient_data(root: Path, val_fraction: float, background: np.ndarray | None =
         val.append(keep)
     if not frames:
         raise RuntimeError(f"{root}: no heading labels in the walk chunks")
+    masks = _run_split(val, val_fraction)
+    if spin_model is not None:
+        for ch, labels in spin_heading_labels(root, spin_model):
+            frames.add(ch, np.arange(len(labels)))
+            boxes.append(ch["boxes"])
+            heading.append(labels)
+            masks.append(_split(len(labels), val_fraction))
     return OrientData(frames, np.concatenate(boxes).astype(np.float64),
-                      np.concatenate(heading), np.concatenate(_run_split(val, val_fraction)),
-                      background)
+                      np.concatenate(heading), np.concatenate(masks), background)
+
+
+def spin_heading_labels(root: Path, model: DetectorModel
+                        ) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
+    """(spin chunk, image heading of each frame) for the spins of ``root`` whose
+    orientation-estimator answers (``model``'s, on crops of the labelled boxes) fit one
+    local floor-to-image map over the commanded turn (:func:`spin_headings`)."""
+    cfg = model.cfg
+    det = Detector(model, "spin-labels")
+    bg = model.background_image()
+    bg = bg if bg.any() else None
+    out = []
+    for ch in load_kind(root, "spins"):
+        if "yaw_cmd" not in ch:
+            continue  # recorded without its commanded turn (an older or a hand-driven spin)
+        est = np.array([det.heading_estimate(orientation_crop(
+            f, bg, *crop_window(box, cfg.orient_margin, cfg.crop_pad), cfg)).heading
+            for f, box in zip(unpack_jpegs(ch), ch["boxes"], strict=True)])
+        fit = spin_headings(est, ch["yaw_cmd"])
+        if fit is not None:
+            out.append((ch, fit.labels))
+    return out
 
 
 def _run_split(runs: list[np.ndarray], frac: float) -> list[np.ndarray]:
@@ -827,13 +858,15 @@ def _reinit(module: torch.nn.Module) -> None:
 
 
 def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
-                      cb: Callback | None = None, attempts: int = 3) -> dict[str, float]:
+                      cb: Callback | None = None, attempts: int = 3,
+                      restart: bool = True) -> dict[str, float]:
     """Train model.orientation on walk crops with heading-from-motion labels.
 
     The estimator starts from weights drawn from the seed, so an install is repeatable. A
     few starts never leave the "every heading equally likely" plateau within the budget
     (held-out median error near 90 deg); such a run is started again from other weights, up
-    to ``attempts`` runs in all, and the best run is kept.
+    to ``attempts`` runs in all, and the best run is kept. ``restart=False``: one run that
+    goes on from the estimator's current weights (the second stage, with spin labels).
     """
     cfg = model.cfg
     tr = np.nonzero(~data.val)[0]
@@ -852,10 +885,11 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
                 "val_score": float(np.median(e) + 0.2 * np.percentile(e, 95))}
 
     best: tuple[float, dict[str, torch.Tensor], dict[str, float]] | None = None
-    for attempt in range(attempts):
-        rng = np.random.default_rng([s.seed, 41, attempt])
+    for attempt in range(attempts if restart else 1):
+        rng = np.random.default_rng([s.seed, 41, attempt, int(restart)])
         torch.manual_seed(s.seed + 2 + 1000 * attempt)
-        _reinit(model.orientation)
+        if restart:
+            _reinit(model.orientation)
 
         def step_fn(_step: int, rng: np.random.Generator = rng) -> torch.Tensor:
             x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
@@ -877,6 +911,24 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
     assert best is not None
     model.orientation.load_state_dict(best[1])
     return {**best[2], "orientation_attempts": attempt + 1}
+
+
+def train_with_spin_headings(model: DetectorModel, root: Path, walk: OrientData,
+                             s: TrainSettings, cb: Callback | None = None) -> dict[str, float]:
+    """The second stage of orientation training: the estimator trained on the walk labels
+    the spins (:func:`spin_heading_labels`), and goes on training on walk and spin frames
+    for half the budget. Spins at five places show every heading there, which the walk's
+    few straight runs through each place do not. Nothing to do without usable spins."""
+    data = orient_data(root, s.val_fraction, walk.background, spin_model=model)
+    n_spin = len(data.heading) - len(walk.heading)
+    info: dict[str, float] = {"spin_heading_frames": n_spin}
+    if n_spin <= 0:
+        return info
+    half = dataclasses.replace(s, max_steps=max(s.max_steps // 2, 1),
+                               max_seconds=s.max_seconds / 2)
+    out = train_orientation(model, data, half, cb, restart=False)
+    info.update({k.replace("orientation_", "orientation_spins_"): v for k, v in out.items()})
+    return info
 
 
 # -- whole install ---------------------------------------------------------------------------------
@@ -958,6 +1010,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     odata = orient_data(root, train.val_fraction, background)
     summary["heading_labels"] = len(odata.heading)
     metrics.update(train_orientation(model, odata, train, cb))
+    metrics.update(train_with_spin_headings(model, root, odata, train, cb))
     cfg, calibration = calibrate_min_score(model, root, seed=train.seed)
     metrics.update(calibration)
     summary["install_s"] = round(time.perf_counter() - t0, 1)
