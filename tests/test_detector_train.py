@@ -41,6 +41,7 @@ from relay.detector.train import (
     _orient_batch,
     _orient_context,
     background_image,
+    orient_data,
     paste,
     pasted_frames,
     position_data,
@@ -48,6 +49,7 @@ from relay.detector.train import (
     size_by_row,
     train_orientation,
     train_position,
+    train_with_spin_headings,
 )
 
 CAM = "7"
@@ -403,3 +405,46 @@ def test_score_threshold_sits_between_the_empty_scene_and_the_robot(
     assert info["score_pos_below"] == 0
     assert info["score_neg_false"] == (10 if neg_level else 0)
     assert info["score_neg_false_after"] == (10 if neg_level == 120 else 0)
+
+
+def test_spin_frames_join_the_orientation_set_with_fitted_headings(world: World, spin_dir,
+                                                                  tmp_path, monkeypatch) -> None:
+    """The second orientation stage: spins recorded with their commanded turn are labelled
+    through the fitted local map and trained on with the walk; a spin whose estimates fit
+    no map is left out; without usable spins nothing is trained."""
+    import relay.detector.model as model_mod
+
+    root = tmp_path / "cam"
+    shutil.copytree(spin_dir, root)
+    collect_walk(world, CAM, root, _TruthDetector(world), TINY)
+    j = np.array([[1.0, 0.3], [0.1, 0.4]])  # the local map the stub estimator "sees"
+    spin_paths = chunks(root, "spins")
+    answers: list[float] = []
+    for k, path in enumerate(spin_paths):
+        d = dict(np.load(path))
+        yaw = np.linspace(0.0, 6 * math.pi, len(d["stamp_ns"]))
+        d["yaw_cmd"] = yaw.astype(np.float32)
+        np.savez(path, **d)
+        if k == 0:  # answers that fit no map: this spin is left out
+            answers += list(np.random.default_rng(k).uniform(-math.pi, math.pi, len(yaw)))
+        else:
+            dd = np.c_[np.cos(yaw), np.sin(yaw)] @ j.T
+            answers += list(np.arctan2(dd[:, 1], dd[:, 0]))
+    it = iter(answers)
+    monkeypatch.setattr(model_mod.Detector, "heading_estimate",
+                        lambda self, crop: model_mod.HeadingEstimate(*(next(it),) * 3, 0.0))
+    torch.manual_seed(0)
+    model = DetectorModel(DetectorConfig())
+    model.set_background(background_image(root))
+    walk = orient_data(root, 0.2, model.background_image())
+    s = TrainSettings(max_steps=4, batch=8, eval_every=2, max_seconds=40)
+    before = {k: v.clone() for k, v in model.orientation.state_dict().items()}
+    out = train_with_spin_headings(model, root, walk, s, cb=lambda *_: None)
+    n_spin = sum(len(np.load(p)["stamp_ns"]) for p in spin_paths[1:])
+    assert out["spin_heading_frames"] == n_spin
+    assert out["orientation_spins_steps"] == 2  # half the budget
+    assert any(not torch.equal(v, before[k]) for k, v in model.orientation.state_dict().items())
+
+    it = iter(np.random.default_rng(9).uniform(-math.pi, math.pi, len(answers)))
+    assert train_with_spin_headings(model, root, walk, s, cb=lambda *_: None) == {
+        "spin_heading_frames": 0}
