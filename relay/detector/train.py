@@ -384,6 +384,9 @@ class JpegFrames(Sequence):
         data, off = chunk["jpeg"], chunk["jpeg_off"]
         self._blobs += [data[off[i]:off[i + 1]].copy() for i in idx]
 
+    def extend(self, other: JpegFrames) -> None:
+        self._blobs += other._blobs
+
     def __len__(self) -> int:
         return len(self._blobs)
 
@@ -392,16 +395,13 @@ class JpegFrames(Sequence):
 
 
 def orient_data(root: Path, val_fraction: float, background: np.ndarray | None = None,
-                spin_model: DetectorModel | None = None, **label_kw: Any) -> OrientData:
-    """Walk chunks with heading labels from motion (frames without a label dropped), and
-    with ``spin_model`` the spin frames too, labelled by :func:`spin_headings` fitted to
-    that model's answers (spins recorded with their commanded turn, ``yaw_cmd``).
+                **label_kw: Any) -> OrientData:
+    """Walk chunks with heading labels from motion (frames without a label dropped).
 
     The held-out split is whole straight runs, spread over the walk (``val_fraction`` of
     the labelled frames): frames of one run share their label and look alike, so a split
-    inside a run would leak; of a spin, its last frames. Frames stay JPEG until used
-    (:class:`JpegFrames`): training reads each once (:func:`_orient_context`), and a long
-    walk would not fit decoded.
+    inside a run would leak. Frames stay JPEG until used (:class:`JpegFrames`): training
+    reads each once (:func:`_orient_context`), and a long walk would not fit decoded.
     """
     frames: JpegFrames = JpegFrames()
     boxes, heading, val = [], [], []
@@ -417,15 +417,28 @@ def orient_data(root: Path, val_fraction: float, background: np.ndarray | None =
         val.append(keep)
     if not frames:
         raise RuntimeError(f"{root}: no heading labels in the walk chunks")
-    masks = _run_split(val, val_fraction)
-    if spin_model is not None:
-        for ch, labels in spin_heading_labels(root, spin_model):
-            frames.add(ch, np.arange(len(labels)))
-            boxes.append(ch["boxes"])
-            heading.append(labels)
-            masks.append(_split(len(labels), val_fraction))
     return OrientData(frames, np.concatenate(boxes).astype(np.float64),
-                      np.concatenate(heading), np.concatenate(masks), background)
+                      np.concatenate(heading), np.concatenate(_run_split(val, val_fraction)),
+                      background)
+
+
+def with_spin_headings(walk: OrientData, root: Path, model: DetectorModel,
+                       val_fraction: float) -> OrientData:
+    """The walk's orientation set plus the spin frames of ``root``, labelled by
+    :func:`spin_headings` fitted to ``model``'s answers (spins recorded with their
+    commanded turn, ``yaw_cmd``); each spin's last ``val_fraction`` of frames held out."""
+    if not isinstance(walk.frames, JpegFrames):
+        raise TypeError("with_spin_headings: the walk set's frames must be JpegFrames")
+    frames = JpegFrames()
+    frames.extend(walk.frames)
+    boxes, heading, val = [walk.boxes], [walk.heading], [walk.val]
+    for ch, labels in spin_heading_labels(root, model):
+        frames.add(ch, np.arange(len(labels)))
+        boxes.append(ch["boxes"].astype(np.float64))
+        heading.append(labels)
+        val.append(_split(len(labels), val_fraction))
+    return OrientData(frames, np.concatenate(boxes), np.concatenate(heading),
+                      np.concatenate(val), walk.background)
 
 
 def spin_heading_labels(root: Path, model: DetectorModel
@@ -919,7 +932,7 @@ def train_with_spin_headings(model: DetectorModel, root: Path, walk: OrientData,
     the spins (:func:`spin_heading_labels`), and goes on training on walk and spin frames
     for half the budget. Spins at five places show every heading there, which the walk's
     few straight runs through each place do not. Nothing to do without usable spins."""
-    data = orient_data(root, s.val_fraction, walk.background, spin_model=model)
+    data = with_spin_headings(walk, root, model, s.val_fraction)
     n_spin = len(data.heading) - len(walk.heading)
     info: dict[str, float] = {"spin_heading_frames": n_spin}
     if n_spin <= 0:
