@@ -660,24 +660,29 @@ class Experiment:
                                    f"{exc}") from None
                 time.sleep(0.2)
 
-    def _wait_subscribed(self, bus: Any, stack: Stack, key: str, what: str,
-                         timeout_s: float) -> None:
+    @staticmethod
+    def _wait_until(stack: Stack, done: Any, failure: str, timeout_s: float,
+                    pause_s: float = 0.0) -> None:
+        """Call ``done()`` (it may block a while) until it is true; the operators' processes
+        are checked in between, and RunError(failure) after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        while not bus.wait_for_subscribers(key, 1.0):
+        while not done():
             stack.check()
             if time.monotonic() > deadline:
-                raise RunError(f"{what} did not subscribe to {key} within {timeout_s:g} s")
+                raise RunError(failure)
+            time.sleep(pause_s)
+
+    def _wait_subscribed(self, bus: Any, stack: Stack, key: str, what: str,
+                         timeout_s: float) -> None:
+        self._wait_until(stack, lambda: bus.wait_for_subscribers(key, 1.0),
+                         f"{what} did not subscribe to {key} within {timeout_s:g} s", timeout_s)
 
     def _wait_ready(self, bus: Any, keys: Any, stack: Stack, role: str,
                     timeout_s: float) -> None:
         """Until an operator of ``role`` answers on its stats key, which the runner serves
         after every subscription of the operator is declared."""
-        deadline = time.monotonic() + timeout_s
-        while not bus.query(keys.stats(role), timeout_s=1.0):
-            stack.check()
-            if time.monotonic() > deadline:
-                raise RunError(f"the {role} was not ready within {timeout_s:g} s")
-            time.sleep(0.2)
+        self._wait_until(stack, lambda: bool(bus.query(keys.stats(role), timeout_s=1.0)),
+                         f"the {role} was not ready within {timeout_s:g} s", timeout_s, 0.2)
 
     def _graph_valid(self, inputs: dict[str, Any]) -> bool:
         from relay.messages import CameraGraph, DecodeError

@@ -641,9 +641,8 @@ class Installer:
         self._threads()
         ck = load_checkpoint(data.position_path)
         try:
-            background = ck.model.background_image()
             odata = orient_data(data.root, self.train.val_fraction,
-                                background if background.any() else None)
+                                ck.model.known_background())
             self.bar("orientation", 0, self.train.max_steps)
             metrics = {**ck.metrics, **train_orientation(ck.model, odata, self.train,
                                                          self.bar)}

@@ -202,6 +202,11 @@ class DetectorModel(nn.Module):
     def background_image(self) -> np.ndarray:
         return self.background.numpy()
 
+    def known_background(self) -> np.ndarray | None:
+        """The empty scene, or None while it is unset (all zero)."""
+        bg = self.background_image()
+        return bg if bg.any() else None
+
 
 # -- image preparation (shared by training and inference) -------------------------------
 
@@ -352,6 +357,9 @@ class Detector:
         self.cfg = model.cfg
         self.camera_id = camera_id
         self.version = version
+        # Read once, not per frame (a scan of the whole image): the empty scene is set
+        # before a detector is made from a model and does not change after.
+        self.background = model.known_background()
 
     @classmethod
     def load(cls, path: str | Path) -> Detector:
@@ -372,8 +380,7 @@ class Detector:
         if peak < cfg.heat_threshold:
             return DetectorOutput(False, score=peak, extra={"peak": peak})
         cu, cv_, side = crop_window(box0, cfg.coarse_margin, cfg.crop_pad)
-        bg = self.model.background_image()
-        bg = bg if bg.any() else None
+        bg = self.background
         crop = refiner_crop(frame, bg, cu, cv_, side, cfg)
         r = self.model.refiner(to_tensor(crop)[None])[0].numpy()
         obj = 1.0 / (1.0 + math.exp(-float(r[6])))

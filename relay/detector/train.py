@@ -448,8 +448,7 @@ def spin_heading_labels(root: Path, model: DetectorModel
     local floor-to-image map over the commanded turn (:func:`spin_headings`)."""
     cfg = model.cfg
     det = Detector(model, "spin-labels")
-    bg = model.background_image()
-    bg = bg if bg.any() else None
+    bg = det.background
     out = []
     for ch in load_kind(root, "spins"):
         if "yaw_cmd" not in ch:
@@ -733,8 +732,7 @@ def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
     """Train model.refiner on crops from spin and negative frames (masked by the model's
     background when the config says so: set it first)."""
     cfg = model.cfg
-    bg = model.background_image()
-    bg = bg if bg.any() else None
+    bg = model.known_background()
     if cfg.refine_mask and bg is None:
         raise ValueError("train_refiner: refine_mask needs the model's background set first")
     rng = np.random.default_rng([s.seed, 31])
@@ -915,7 +913,6 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
         model.orientation.eval()
         with torch.no_grad():
             med = eval_fn()["val_heading_med_deg"]
-        out["orientation_attempts"] = attempt + 1
         if best is None or out["orientation_best_val_score"] < best[0]:
             state = {k: v.detach().clone() for k, v in model.orientation.state_dict().items()}
             best = (out["orientation_best_val_score"], state, out)
