@@ -13,7 +13,10 @@ Rows (CPU time of this process per frame, mean, all threads: on a shared machine
 time mostly measures the other processes; the median wall time is printed beside it; ratios
 against the first row, all rows measured interleaved frame by frame in one run):
 
-* ``detect``: ``Detector.detect`` on the decoded frame (bare inference, the baseline);
+* ``detect, model as trained``: ``Detector.detect`` on the decoded frame with
+  ``optimize=False``: the training model's layers as they are (bare inference, the baseline);
+* ``detect``: the same with the detector's inference copy of the model (batch norms folded,
+  channels-last; what the operator runs);
 * ``decode + detect``: JPEG decoding and inference;
 * ``operator (in-process)``: the operator's frame handler through
   :class:`relay.fakebus.OperatorHarness` (message decoding, checkpoint check, JPEG
@@ -140,6 +143,7 @@ def main() -> int:
             save_checkpoint(model_dir / f"{CAM}.pt", model, model.cfg, CAM, {}, {})
         ck = load_checkpoint(model_dir / f"{CAM}.pt")
         det = Detector(ck.model, ck.camera_id, ck.version)
+        plain = Detector(ck.model, ck.camera_id, ck.version, optimize=False)
         harness = OperatorHarness(DetectorOperator(config.load(
             DetectorOperatorSettings, model_dir=str(model_dir))))
         remote = ZenohHop(model_dir)
@@ -150,6 +154,7 @@ def main() -> int:
 
         decoded = [decode(f) for f in items]
         ways = {
+            "detect, model as trained": lambda i: plain.detect(decoded[i]),
             "detect": lambda i: det.detect(decoded[i]),
             "decode + detect": lambda i: det.detect(decode(items[i])),
             "operator (in-process)": lambda i: harness.send(K.frame(CAM), items[i]),
@@ -178,9 +183,9 @@ def main() -> int:
     print(f"camera {CAM}, {len(items)} frames {items[0].width}x{items[0].height}, JPEG median "
           f"{size:.0f} KiB, model {'--model' if args.model else 'untrained (sees all)'}, "
           f"{seen}/{len(harness.outputs)} seen; one torch thread")
-    print(f"  {'':<24} {'CPU ms/frame':>12} {'ratio':>6}   {'wall ms (median)':>16} {'ratio':>6}")
+    print(f"  {'':<26} {'CPU ms/frame':>12} {'ratio':>6}   {'wall ms (median)':>16} {'ratio':>6}")
     for name, c, w in rows:
-        print(f"  {name:<24} {c:12.2f} {c / base_cpu:6.2f}   {w:16.2f} {w / base_wall:6.2f}")
+        print(f"  {name:<26} {c:12.2f} {c / base_cpu:6.2f}   {w:16.2f} {w / base_wall:6.2f}")
     return 0
 
 

@@ -102,6 +102,34 @@ def test_checkpoint_round_trip(tmp_path) -> None:
     assert Detector(m).detect(frame) == Detector.load(p).detect(frame)
 
 
+def test_inference_copy_answers_as_the_model_and_is_a_snapshot() -> None:
+    cfg0 = DetectorConfig(**{**SMALL.to_dict(), "heat_threshold": 0.0, "obj_threshold": 0.0})
+    m = _model(4, cfg0)
+    rng = np.random.default_rng(5)
+    with torch.no_grad():  # batch norms that do something: folding them must keep it
+        for b in m.modules():
+            if isinstance(b, torch.nn.BatchNorm2d):
+                b.running_mean.uniform_(-0.2, 0.2)
+                b.running_var.uniform_(0.5, 2.0)
+                b.weight.uniform_(0.5, 1.5)
+                b.bias.uniform_(-0.2, 0.2)
+    m.set_background(rng.integers(0, 255, (128, 160, 3), dtype=np.uint8))
+    fast, plain = Detector(m, "7"), Detector(m, "7", optimize=False)
+    frames = [rng.integers(0, 255, (128, 160, 3), dtype=np.uint8) for _ in range(4)]
+    for frame in frames:
+        a, b = fast.detect(frame), plain.detect(frame)
+        assert a.seen and b.seen
+        np.testing.assert_allclose(a.center, b.center, atol=1e-3)
+        np.testing.assert_allclose(a.bbox, b.bbox, atol=1e-3)
+        assert abs(math.remainder(a.heading - b.heading, 2 * math.pi)) < 1e-3
+        assert a.score == pytest.approx(b.score, abs=1e-5)
+    before = fast.detect(frames[0])
+    with torch.no_grad():  # training on after the detector was made does not reach it
+        m.refiner.fc[-1].bias.add_(0.3)
+    assert fast.detect(frames[0]) == before
+    assert plain.detect(frames[0]).center != before.center
+
+
 def test_missing_corrupt_and_incompatible_checkpoints(tmp_path) -> None:
     with pytest.raises(DetectorError, match="no checkpoint file"):
         load_checkpoint(tmp_path / "absent.pt")

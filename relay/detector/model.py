@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
+from copy import deepcopy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from relay.atomic import write_atomic
 
@@ -349,12 +351,49 @@ def opposite_mass(probs: np.ndarray, heading: float) -> float:
     return float(probs[np.abs(d) <= math.pi / 4].sum())
 
 
-class Detector:
-    """One camera's detector: BGR frame -> :class:`DetectorOutput` in full-res pixels."""
+def fuse_batch_norms(net: nn.Module) -> nn.Module:
+    """``net`` with every ``_conv`` block's convolution and batch norm folded into one
+    convolution, in place: the same function in eval mode, one layer less per block."""
+    for name, child in net.named_children():
+        if (isinstance(child, nn.Sequential) and len(child) == 3
+                and isinstance(child[0], nn.Conv2d) and isinstance(child[1], nn.BatchNorm2d)):
+            setattr(net, name, nn.Sequential(fuse_conv_bn_eval(child[0], child[1]), child[2]))
+        else:
+            fuse_batch_norms(child)
+    return net
 
-    def __init__(self, model: DetectorModel, camera_id: str = "", version: str = ""):
+
+def inference_copy(net: nn.Module) -> nn.Module:
+    """An eval-mode copy of ``net`` for inference: batch norms folded into the convolutions
+    and the weights channels-last (the layout oneDNN runs fastest on CPU). Together about
+    1.5x faster per frame on one core (benchmarks/bench_detector_operator.py); outputs agree
+    with ``net``'s to float rounding. Feed it :func:`as_channels_last` inputs."""
+    copy = fuse_batch_norms(deepcopy(net).eval())
+    return copy.to(memory_format=torch.channels_last)
+
+
+def as_channels_last(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+class Detector:
+    """One camera's detector: BGR frame -> :class:`DetectorOutput` in full-res pixels.
+
+    It runs on a snapshot of the model taken when it is made (:func:`inference_copy`, or the
+    model itself with ``optimize=False``): training the model further does not change it."""
+
+    def __init__(self, model: DetectorModel, camera_id: str = "", version: str = "",
+                 optimize: bool = True):
         self.model = model.eval()
         self.cfg = model.cfg
+        self.optimize = optimize
+        if optimize:
+            self._position, self._refiner, self._orientation = (
+                inference_copy(net) for net in (model.position, model.refiner,
+                                                model.orientation))
+        else:
+            self._position, self._refiner, self._orientation = (
+                model.position, model.refiner, model.orientation)
         self.camera_id = camera_id
         self.version = version
         # Read once, not per frame (a scan of the whole image): the empty scene is set
@@ -376,13 +415,13 @@ class Detector:
             raise DetectorError(f"frame: {frame.shape[1]}x{frame.shape[0]} but the detector "
                                 f"was trained for {cfg.frame_w}x{cfg.frame_h}")
         x = to_tensor(downscale(frame, cfg))[None]
-        peak, _c0, box0 = decode_position(self.model.position(x), cfg)
+        peak, _c0, box0 = decode_position(self._position(self._input(x)), cfg)
         if peak < cfg.heat_threshold:
             return DetectorOutput(False, score=peak, extra={"peak": peak})
         cu, cv_, side = crop_window(box0, cfg.coarse_margin, cfg.crop_pad)
         bg = self.background
         crop = refiner_crop(frame, bg, cu, cv_, side, cfg)
-        r = self.model.refiner(to_tensor(crop)[None])[0].numpy()
+        r = self._refiner(self._input(to_tensor(crop)[None]))[0].numpy()
         obj = 1.0 / (1.0 + math.exp(-float(r[6])))
         score = peak * obj
         if obj < cfg.obj_threshold or score < cfg.min_score:
@@ -405,6 +444,9 @@ class Detector:
                               float(min(max(score, 0.0), 1.0)),
                               {"peak": peak, "obj": obj, **extra})
 
+    def _input(self, x: torch.Tensor) -> torch.Tensor:
+        return as_channels_last(x) if self.optimize else x
+
     @torch.inference_mode()
     def heading_estimate(self, crop: np.ndarray) -> HeadingEstimate:
         """Heading (rad) of an orientation crop; with ``orient_mirror`` the mean direction of
@@ -418,11 +460,11 @@ class Detector:
         cfg = self.cfg
         n = cfg.n_bins
         if not cfg.orient_mirror:
-            out = self.model.orientation(to_tensor(crop)[None])
+            out = self._orientation(self._input(to_tensor(crop)[None]))
             a = float(decode_heading(out, n)[0])
             probs = torch.softmax(out[0, :n], 0).numpy()
             return HeadingEstimate(a, a, a, opposite_mass(probs, a))
-        out = self.model.orientation(to_tensor(np.stack([crop, crop[:, ::-1]])))
+        out = self._orientation(self._input(to_tensor(np.stack([crop, crop[:, ::-1]]))))
         a, b = decode_heading(out, n).tolist()
         b = math.pi - b
         p = torch.softmax(out[:, :n], 1).numpy()
