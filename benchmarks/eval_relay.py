@@ -10,18 +10,19 @@ destination cycle, scored by relay/experiment.py against relay/human_baseline.py
 does not: the learned parts. Detections are the simulator's truth (centre, image heading,
 box), the drivable masks are the simulator's, and the graph is an oracle: for every pair of
 cameras that both see the whole robot somewhere, an edge both ways at the co-visible floor
-point farthest from obstacles (the paper's rule, on true positions). Everything runs in this
-process in lockstep (the simulator's fast clock): frames of every camera each tick, commands
-acting 50 ms after they are published, the same operators and messages as on the bus.
+point farthest from obstacles (the paper's rule, on true positions), with the homography
+between the two images fitted on the co-visible points as the graph service fits it on
+co-detections. Everything runs in this process in lockstep (the simulator's fast clock):
+frames of every camera each tick, commands acting 50 ms after they are published, the same
+operators and messages as on the bus.
 
 Per traversal: time = the controller's stop - the first command that moves the robot
 (turning included; message time, the pre-move computation excluded), pre-move = wall time
-of handling the goal: the route search, and the fields every controller builds for the Plan
-and for the first step (one after the other in this process; in parallel processes on the
-bus, so this is an upper bound), success = stopped within 5 px of the target with no
-collision. The human row: the shortest collision-free path between the destinations' floor
-points at the robot's limits, starting with the heading it arrived with
-(HumanBaseline.cycle_times).
+of handling the goal: the route search and the first step's field (the controllers only
+announce Plans, as in the experiment on the bus, where the planner relays), success =
+stopped within 5 px of the target with no collision. The human row: the shortest
+collision-free path between the destinations' floor points at the robot's limits, starting
+with the heading it arrived with (HumanBaseline.cycle_times).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ from relay.experiment import (
     run_protocol,
 )
 from relay.fakebus import OperatorHarness
+from relay.handover import fit_homography, invert_homography
 from relay.human_baseline import HumanBaseline
 from relay.install import InstallError, apply_overrides
 from relay.keyexpr import intersects
@@ -95,6 +97,23 @@ def scan(world: World) -> list[tuple[float, float, float, frozenset[str]]]:
     return out
 
 
+def covisible_centres(world: World, a: str, b: str, both, step_m: float = 0.1) -> np.ndarray:
+    """Rows (u_a, v_a, u_b, v_b): the robot's true centre in both cameras at every reachable
+    floor point within 0.6 m of the co-visible scan points ``both`` where both cameras see
+    all of it, on a ``step_m`` grid (what co-detections give the graph service)."""
+    xy = np.array([(p[0], p[1]) for p in both])
+    lo, hi = xy.min(0) - 0.6, xy.max(0) + 0.6
+    rows = []
+    for x in np.arange(lo[0], hi[0], step_m):
+        for y in np.arange(lo[1], hi[1], step_m):
+            if not world.is_reachable(x, y):
+                continue
+            world.place_robot(float(x), float(y), 0.0)
+            if full_view(world, a) and full_view(world, b):
+                rows.append((*world.truth(a).center, *world.truth(b).center))
+    return np.array(rows, np.float64).reshape(-1, 4)
+
+
 def oracle_graph(world: World, points) -> CameraGraph:
     edges = []
     ids = list(world.camera_ids)
@@ -106,7 +125,11 @@ def oracle_graph(world: World, points) -> CameraGraph:
             x, y, _c, _cams = max(both, key=lambda p: p[2])
             world.place_robot(x, y, 0.0)
             pa, pb = world.truth(a).center, world.truth(b).center
-            edges += [HandoverEdge(a, b, pa, pb, len(both)), HandoverEdge(b, a, pb, pa, len(both))]
+            seen = covisible_centres(world, a, b, both)
+            h_ab = fit_homography(seen[:, :2], seen[:, 2:])
+            h_ba = invert_homography(h_ab)
+            edges += [HandoverEdge(a, b, pa, pb, len(both), homography=h_ab if h_ba else ()),
+                      HandoverEdge(b, a, pb, pa, len(both), homography=h_ba)]
     return CameraGraph(tuple(ids), tuple(edges), revision=1)
 
 
@@ -129,6 +152,7 @@ class SimRunner:
             self.harnesses.append(OperatorHarness(Controller(config.load(
                 ControllerOperatorSettings, robot=R, cam=(cam,), mask_dir=str(mask_dir),
                 field=field, linear_speed=linear_speed, wall_timeout_s=1e6,
+                follow_plans=False,
                 **(controller_overrides or {})),
                 clock=self.clock)))
         self.pending: list[tuple[int, CmdVel]] = []
@@ -196,8 +220,8 @@ class SimRunner:
         self.out.clear()
         goal_id = f"r{leg.run}-{leg.index}"
         started = time.perf_counter()
-        # Synchronous here: the planner plans, every controller handles the Plan and the step
-        # goal (building their fields) before this returns.
+        # Synchronous here: the planner plans and the first step's controller builds its
+        # field before this returns.
         self.publish(K.traverse(R), Goal(R, dst.cam, dst.u, dst.v, goal_id, world.time_ns))
         premove_s = time.perf_counter() - started
         first_move_ns = None

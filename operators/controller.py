@@ -73,7 +73,7 @@ from relay.drivable import (
     erode_for_robot,
     load_mask,
 )
-from relay.field import Field, FieldError, make_field
+from relay.field import Field, FieldError, clearance_map, make_field
 from relay.keys import check_name
 from relay.messages import CameraInfo, CmdVel, Detection, Goal, Plan, Status
 
@@ -148,6 +148,10 @@ class ControllerOperatorSettings:
         True, "drive Plans by itself (no planner running); off when a planner relays the "
               "robot with one Goal per step, so Plans are only announcements")
     field_cache: int = setting(8, "fields kept per camera for targets met again (count)")
+    aim_clearance_px: float = setting(
+        15.0, "a waypoint Goal with an aim is driven on past towards the aim up to the last "
+              "point this clear of obstacles and the image border (px; 0 = ignore aims, "
+              "drive to the waypoint)")
     mask_margin_px: float = setting(
         0.0, "keep the detected centre this far (px) inside the stored mask: 0 for a mask of "
              "where the robot centre may stand; for a mask of the visible floor, about the "
@@ -185,6 +189,9 @@ class ControllerOperatorSettings:
                              f"{self.robot_margin_extra_px}")
         if not 0 <= self.field_cache <= 256:
             raise ValueError(f"field_cache must be in [0, 256], got {self.field_cache}")
+        if not (math.isfinite(self.aim_clearance_px) and self.aim_clearance_px >= 0):
+            raise ValueError(f"aim_clearance_px must be finite and >= 0 px, got "
+                             f"{self.aim_clearance_px}")
         for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s", "query_timeout_s",
                      "near_goal_s"):
             value = getattr(self, name)
@@ -361,14 +368,18 @@ class Controller:
 
     def _take(self, cam: str, u: float, v: float, goal_id: str, stamp_ns: int,
               plan: Plan | None = None, step: int = 0, active: bool = True,
-              through: bool = False) -> list:
-        """Build the field and make (u, v) in ``cam`` the target; publications to send."""
+              through: bool = False, aim: tuple[float, float] | None = None) -> list:
+        """Build the field and make (u, v) in ``cam`` the target (or, for a waypoint with an
+        ``aim``, the point on the way from (u, v) to it: :meth:`_aimed`); publications to
+        send."""
         state = self.cams[cam]
         steps = len(plan.steps) if plan else 0
         if state.mask is None and not self._load(state):
             return [self._status("failed", stamp_ns, goal_id=goal_id, cam=cam, step=step,
                                  steps=steps, detail=f"camera {cam} has no drivable mask: "
                                                      f"{state.error}")]
+        if through and aim is not None and self.settings.aim_clearance_px > 0:
+            u, v = self._aimed(state, u, v, aim)
         try:
             fld = self._field(state, u, v)
         except FieldError as exc:
@@ -394,6 +405,38 @@ class Controller:
             while len(state.fields) > self.settings.field_cache:
                 state.fields.pop(next(iter(state.fields)))
         return fld
+
+    def _aimed(self, state: CameraState, u: float, v: float,
+               aim: tuple[float, float]) -> tuple[float, float]:
+        """The target of a waypoint (u, v) with an aim: on from (u, v) straight towards
+        ``aim`` (the next camera's target seen in this image, possibly off it) for as long
+        as the planning mask is free, up to the last point there at least
+        ``aim_clearance_px`` from obstacles and the image border (or as clear as (u, v) is,
+        if less), and at most to ``aim`` itself. The robot then drives through the overlap
+        on the way to the next target rather than to the handover point and round; where
+        the way on is blocked at once, it is (u, v) as before."""
+        length = math.hypot(aim[0] - u, aim[1] - v)
+        if not math.isfinite(length) or length < 1.0:
+            return u, v
+        free = (self._planning_mask(state, u, v) > 0).astype(np.uint8)
+        h, w = free.shape
+        if not (0 <= round(u) < w and 0 <= round(v) < h) or not free[round(v), round(u)]:
+            return u, v
+        clear = clearance_map(free)  # to obstacles and to the image border
+        need = min(self.settings.aim_clearance_px, float(clear[round(v), round(u)]))
+        t = np.arange(1, math.floor(length) + 1) / length  # 1 px steps, aim itself last
+        pu, pv = u + t * (aim[0] - u), v + t * (aim[1] - v)
+        col, row = np.round(pu).astype(np.int64), np.round(pv).astype(np.int64)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        ok = np.zeros(len(t), bool)
+        ok[inside] = free[row[inside], col[inside]] > 0
+        blocked = np.flatnonzero(~ok)
+        n = int(blocked[0]) if len(blocked) else len(t)  # the free run from (u, v)
+        clear_enough = np.flatnonzero(clear[row[:n], col[:n]] >= need) if n else []
+        if not len(clear_enough):
+            return u, v
+        last = int(clear_enough[-1])
+        return float(pu[last]), float(pv[last])
 
     def _margin_px(self, state: CameraState, v: float) -> float:
         """The margin the planning mask keeps at image row ``v`` (px; 0 without one)."""
@@ -462,7 +505,7 @@ class Controller:
         if goal.cam not in self.cams:
             return out  # another camera's controller drives now
         out += self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns,
-                          through=goal.through)
+                          through=goal.through, aim=goal.aim)
         # The detection that made the planner hand over has usually reached this controller
         # before the goal did: answer it now rather than one frame later (and a simulator in
         # lockstep, waiting for the command of this frame, does not stall).

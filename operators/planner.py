@@ -73,6 +73,10 @@ class PlannerOperatorSettings:
     early_handover_px: float = setting(
         _RELAY.early_handover_px, "hand over already within this distance (px) when the next "
                                   "camera sees the robot ahead of the handover point (0 = off)")
+    aim_through_overlap: bool = setting(
+        _RELAY.aim_through_overlap, "drive on through the overlap towards the next target "
+                                    "(the edge's homography) and hand over once the next "
+                                    "camera sees the whole robot ahead of the handover point")
     success_radius_px: float = setting(
         _RELAY.success_radius_px, "success within this distance of the target (px)")
     handover_timeout_s: float = setting(
@@ -125,6 +129,7 @@ class PlannerOperatorSettings:
         return RelaySettings(
             mode=self.cost, handover_radius_px=self.handover_radius_px,
             early_handover_px=self.early_handover_px,
+            aim_through_overlap=self.aim_through_overlap,
             success_radius_px=self.success_radius_px,
             handover_timeout_s=self.handover_timeout_s, lost_timeout_s=self.lost_timeout_s,
             locate_timeout_s=self.locate_timeout_s, fresh_s=self.fresh_s,

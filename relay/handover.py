@@ -30,6 +30,7 @@ about as much as their spatial extent, not their number.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -85,11 +86,82 @@ class Cluster:
         """The directed edges a -> b and b -> a of this cluster (unknown clearance: 0)."""
         keep = _even_sample(len(self.pixels_a), max_pixels)
         ca, cb = (0.0 if np.isnan(c) else c for c in (self.clearance_a, self.clearance_b))
+        h_ab = fit_homography(self.pixels_a, self.pixels_b)
+        h_ba = invert_homography(h_ab)
         ab = HandoverEdge(self.cam_a, self.cam_b, self.pixel_a, self.pixel_b, self.support,
-                          ca, cb, _pixels(self.pixels_a[keep]))
+                          ca, cb, _pixels(self.pixels_a[keep]), h_ab if h_ba else ())
         ba = HandoverEdge(self.cam_b, self.cam_a, self.pixel_b, self.pixel_a, self.support,
-                          cb, ca, _pixels(self.pixels_b[keep]))
+                          cb, ca, _pixels(self.pixels_b[keep]), h_ba)
         return ab, ba
+
+
+# ---------------------------------------------------------------------------------------------
+# The plane of the detected centres (the top of the robot's base, parallel to the floor) seen
+# by two pinhole cameras: pixel a -> pixel b is a homography. Fitted on a cluster's pairs, it
+# tells where a target of camera b lies in camera a's image (off the image, possibly): the
+# relay aims the robot at it through the overlap instead of at the handover point alone.
+
+HOMOGRAPHY_MIN_PAIRS = 12  # pairs a fit needs (8 unknowns, noisy detections)
+HOMOGRAPHY_RANSAC_PX = 4.0  # reprojection error (px in b) of an inlier pair
+HOMOGRAPHY_MIN_INLIERS = 0.5  # share of the pairs the fit must explain
+HOMOGRAPHY_MIN_SPREAD_PX = 5.0  # the pairs must span this much (px, std along both axes in a)
+
+
+def fit_homography(pixels_a: np.ndarray, pixels_b: np.ndarray) -> tuple[float, ...]:
+    """The 3x3 homography (row-major, 9 floats, ``|h[8]| = 1``) taking pixels of a to the
+    same points in b, fitted robustly (RANSAC) on paired pixels, or ``()`` when the pairs
+    do not determine one: too few, bunched together (a line or a spot), mostly outliers,
+    or a map that folds the cluster over (a point behind one camera). Its sign makes
+    ``w = h[6] u + h[7] v + h[8]`` positive at the pairs: points with ``w <= 0`` lie beyond
+    the horizon of the map (:func:`map_point` refuses them)."""
+    a = np.asarray(pixels_a, np.float64).reshape(-1, 2)
+    b = np.asarray(pixels_b, np.float64).reshape(-1, 2)
+    if len(a) != len(b) or len(a) < HOMOGRAPHY_MIN_PAIRS:
+        return ()
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return ()
+    spread = np.sqrt(np.linalg.eigvalsh(np.cov(a.T)))
+    if spread[0] < HOMOGRAPHY_MIN_SPREAD_PX:  # the smaller axis: pairs along a line
+        return ()
+    h, inliers = cv2.findHomography(a, b, cv2.RANSAC, HOMOGRAPHY_RANSAC_PX, maxIters=2000,
+                                    confidence=0.999)
+    if h is None or inliers is None or inliers.mean() < HOMOGRAPHY_MIN_INLIERS:
+        return ()
+    if not np.isfinite(h).all() or abs(h[2, 2]) < 1e-12:
+        return ()
+    h = h / abs(h[2, 2])
+    w = a @ h[2, :2] + h[2, 2]
+    if not ((w > 0).all() or (w < 0).all()):  # the horizon crosses the cluster
+        return ()
+    if w[0] < 0:  # the same map; the sign that says which side of the horizon is seen
+        h = -h
+    return tuple(float(x) for x in h.ravel())
+
+
+def invert_homography(h: tuple[float, ...]) -> tuple[float, ...]:
+    """The inverse of a :func:`fit_homography` result (``()`` for ``()`` or a singular one)."""
+    if len(h) != 9:
+        return ()
+    m = np.array(h, np.float64).reshape(3, 3)
+    if abs(np.linalg.det(m)) < 1e-12:
+        return ()
+    inv = np.linalg.inv(m)  # keeps the sign convention: w > 0 on the seen side
+    if not np.isfinite(inv).all() or abs(inv[2, 2]) < 1e-12:
+        return ()
+    return tuple(float(x) for x in (inv / abs(inv[2, 2])).ravel())
+
+
+def map_point(h: tuple[float, ...], point: tuple[float, float]) -> tuple[float, float] | None:
+    """``point`` (px) through homography ``h``; None without one, or for a point on or
+    beyond the horizon of the map (no image position in front of the camera)."""
+    if len(h) != 9:
+        return None
+    u, v = point
+    w = h[6] * u + h[7] * v + h[8]
+    if not (math.isfinite(w) and w > 1e-9):
+        return None
+    x, y = (h[0] * u + h[1] * v + h[2]) / w, (h[3] * u + h[4] * v + h[5]) / w
+    return (x, y) if math.isfinite(x) and math.isfinite(y) else None
 
 
 def clearance_map(mask: np.ndarray) -> np.ndarray:

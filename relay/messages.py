@@ -30,7 +30,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 
 WIRE_MAJOR = 1
-WIRE_MINOR = 0
+WIRE_MINOR = 1  # 1: HandoverEdge.homography, Goal.aim
 #: Largest payload :func:`decode` accepts by default (a 640x480 JPEG is ~60 KB).
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 
@@ -276,6 +276,10 @@ class Goal:
     # A waypoint of a longer drive (a handover point): keep cruise speed up to it instead of
     # slowing down to stop there, because the planner hands over as the robot passes.
     through: bool = False
+    # With ``through``: where the next target lies in this camera's image (px, possibly
+    # off the image), so the controller may drive on past (u, v) towards it, through the
+    # overlap with the next camera, instead of turning at the handover point. None: no aim.
+    aim: tuple[float, float] | None = None
     TAG: ClassVar[str]
 
 
@@ -369,10 +373,16 @@ class HandoverEdge:
     dst_clearance_px: float = 0.0  # distance of dst_px to the nearest obstacle in dst
     cluster_px: tuple[tuple[float, float], ...] = ()  # u, v px in src of the cluster's pairs
     #: (a sample of at most a few hundred when the cluster is larger; support counts all)
+    #: src px -> dst px on the plane of the detected centres: a 3x3 homography, row-major
+    #: (9 floats), fitted on the cluster's pairs; () where they did not determine one
+    homography: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         _require(self.src != self.dst, f"edge {self.src}->{self.dst} is a self-loop")
         _require(self.support >= 0, "support must be >= 0")
+        _require(len(self.homography) in (0, 9),
+                 f"edge {self.src}->{self.dst}: a homography has 9 entries, got "
+                 f"{len(self.homography)}")
 
 
 GRAPH_FORMAT = "robot-relay/graph"

@@ -58,6 +58,7 @@ from typing import Any
 
 from relay.atomic import write_atomic
 from relay.config import require_finite, setting
+from relay.handover import invert_homography, map_point
 from relay.messages import (
     STATUS_STATES,
     CameraGraph,
@@ -361,6 +362,13 @@ class RelaySettings:
         100.0, "hand over already within this distance of the handover point (px) when the "
               "next camera sees the robot at least as close to its next target as the "
               "handover point is (0 = off)")
+    aim_through_overlap: bool = setting(
+        True, "give a handover step's controller the next target as seen in its image (the "
+              "edge's homography), so it drives on through the overlap towards it; the "
+              "handover is then made as soon as the next camera sees the whole robot "
+              "at least as close to its next target as the handover point is")
+    border_px: float = setting(
+        2.0, "a detection box this close to the image edge (px) is cut, not whole")
     success_radius_px: float = setting(
         5.0, "success: stopped with the detected centre within this distance of the "
              "target (px)")
@@ -396,7 +404,8 @@ class RelaySettings:
         require_finite(self, "handover_radius_px", "success_radius_px", "handover_timeout_s",
                        "lost_timeout_s", "locate_timeout_s", "fresh_s", "camera_silent_s",
                        "timeout_s", above=0)
-        require_finite(self, "settle_s", "ack_timeout_s", "early_handover_px", at_least=0)
+        require_finite(self, "settle_s", "ack_timeout_s", "early_handover_px", "border_px",
+                       at_least=0)
         if self.max_replans < 0:
             raise ValueError(f"max_replans must be >= 0, got {self.max_replans}")
         if not 0 <= self.weak_sighting_ratio <= 1:
@@ -433,6 +442,7 @@ class _Seen:
     seen: bool
     center: tuple[float, float] | None
     score: float = 0.0
+    whole: bool = False  # the box lies inside the image, clear of its edges (_wholly_seen)
 
 
 @dataclass
@@ -462,6 +472,7 @@ class _Traversal:
     history: list[str] = field(default_factory=list)
     compute_s: float = 0.0
     said_waiting: bool = False
+    aimed: bool = False  # the current step's Goal carries an aim (see Relay._aim)
 
 
 Message = Goal | Plan | Status | CmdVel
@@ -528,7 +539,8 @@ class Relay:
 
     def on_detection(self, det: Detection) -> list[Message]:
         self.latest[det.cam] = _Seen(det.stamp_ns, det.seen, det.center if det.seen else None,
-                                     det.score if det.seen else 0.0)
+                                     det.score if det.seen else 0.0,
+                                     det.seen and self._inside_image(det))
         self.now_ns = max(self.now_ns, det.stamp_ns)
         t = self.active
         if t is None:
@@ -748,8 +760,21 @@ class Relay:
         if not t.history or t.history[-1] != step.cam:
             t.history.append(step.cam)
         through = t.step < len(t.route.cameras) - 1  # a handover point: pass it at speed
+        aim = self._aim(t) if through else None
+        t.aimed = aim is not None
         return [Goal(self.robot, step.cam, step.u, step.v, t.sub_id, self.now_ns,
-                     through=through)]
+                     through=through, aim=aim)]
+
+    def _aim(self, t: _Traversal) -> tuple[float, float] | None:
+        """Where the next step's target lies in the current camera's image, through the
+        edge's homography (None without one, or with ``aim_through_overlap`` off)."""
+        assert t.route is not None
+        if not self.settings.aim_through_overlap:
+            return None
+        edge = t.route.edges[t.step]
+        nxt = t.route.steps((t.goal.u, t.goal.v))[t.step + 1]
+        point = map_point(invert_homography(edge.homography), (nxt.u, nxt.v))
+        return None if point is None else (round(point[0], 2), round(point[1], 2))
 
     def _check_handover(self, t: _Traversal) -> list[Message]:
         assert t.route is not None
@@ -761,8 +786,11 @@ class Relay:
             return []
         to_point = math.dist(here.center, edge.src_px)
         near = to_point <= self.settings.handover_radius_px
-        if (near or (to_point <= self.settings.early_handover_px
-                     and self._ahead_in_next(t, edge))) and self._can_take_over(edge):
+        # Stopped at the end of an aimed drive (see _aim) counts as at the point.
+        at_point = near or (t.aimed and t.handover_wait_since is not None)
+        early = (to_point <= self.settings.early_handover_px
+                 or (t.aimed and self._wholly_seen(edge.dst))) and self._ahead_in_next(t, edge)
+        if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
             t.handovers += 1
@@ -782,6 +810,19 @@ class Relay:
             return False
         return (self.latest[edge.dst].score
                 >= self.settings.weak_sighting_ratio * self.latest[edge.src].score)
+
+    def _wholly_seen(self, cam: str) -> bool:
+        seen = self.latest.get(cam)
+        return seen is not None and seen.whole
+
+    def _inside_image(self, det: Detection) -> bool:
+        """Whether the detection box lies inside its image, ``border_px`` clear of the
+        edges (a robot cut by the border is detected, but not well)."""
+        if det.bbox is None or det.width <= 0 or det.height <= 0:
+            return False
+        b = self.settings.border_px
+        x0, y0, x1, y1 = det.bbox
+        return x0 >= b and y0 >= b and x1 <= det.width - 1 - b and y1 <= det.height - 1 - b
 
     def _ahead_in_next(self, t: _Traversal, edge: HandoverEdge) -> bool:
         """Whether the next camera sees the robot at least as close to its own target as the

@@ -520,3 +520,31 @@ def test_hovering_just_outside_the_goal_radius_counts_as_reached(mask_dir):
     for k, v in enumerate((92.0, 93.0, 94.0, 95.0, 96.0)):
         assert of(h2.send(K.detection("7"), det("7", 1.0 + 0.5 * k, (40.0, v),
                                                  heading=math.pi / 2)), Status) == []
+
+
+def aimed(cam, u, v, aim, gid="g1#1.0"):
+    return Goal(robot=ROBOT, cam=cam, u=u, v=v, goal_id=gid, stamp_ns=5, through=True,
+                aim=aim)
+
+
+def test_an_aimed_waypoint_is_driven_on_towards_the_aim_while_the_way_is_clear(mask_dir):
+    """Towards the block (columns 100-119): on along row 60 to 15 px before it. Off the
+    image: to 15 px before the border. Into the wall at once, or without aiming: the
+    waypoint itself."""
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), aimed("7", 40, 60, (150.0, 60.0)))
+    t = h.operator.target
+    assert 84.0 <= t.u <= 86.0 and t.v == pytest.approx(60.0)
+    assert t.through and t.field.goal == (t.u, t.v)
+    h.send(K.goal(ROBOT), aimed("7", 40, 80, (40.0, 900.0), gid="g1#2.0"))
+    t = h.operator.target
+    assert t.u == pytest.approx(40.0) and 103.0 <= t.v <= 105.0  # 119 is the last row
+    h.send(K.goal(ROBOT), aimed("7", 12, 60, (-50.0, 60.0), gid="g1#3.0"))
+    assert (h.operator.target.u, h.operator.target.v) == (12, 60)  # 9 px from the wall
+    off = make(mask_dir, aim_clearance_px=0)
+    off.send(K.goal(ROBOT), aimed("7", 40, 60, (150.0, 60.0)))
+    assert (off.operator.target.u, off.operator.target.v) == (40, 60)
+    # An aim on a goal that is not a waypoint is not one to drive on to.
+    h.send(K.goal(ROBOT), dataclasses.replace(aimed("7", 40, 60, (150.0, 60.0), "g2"),
+                                              through=False))
+    assert (h.operator.target.u, h.operator.target.v) == (40, 60)

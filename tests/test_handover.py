@@ -11,6 +11,9 @@ from relay.handover import (
     cluster_pairs,
     edges_between,
     find_clusters,
+    fit_homography,
+    invert_homography,
+    map_point,
     pairs_by_cameras,
     sample_clearance,
 )
@@ -117,6 +120,61 @@ def test_edges_in_both_directions_with_support_clearance_and_cluster_pixels():
     assert ab.dst_clearance_px == ba.clearance_px == clusters[0].clearance_b
     assert len(ab.cluster_px) == 50 and len(ba.cluster_px) == 50
     assert all(np.hypot(u - 300, v - 300) < 60 for u, v in ab.cluster_px)
+
+
+# A floor seen by two cameras: b sees a's image through a perspective map.
+TRUE_H = np.array([[0.9, -0.2, 40.0], [0.1, 1.3, -60.0], [2e-4, 8e-4, 1.0]])
+
+
+def through(h, p):
+    q = np.c_[p, np.ones(len(p))] @ h.T
+    return q[:, :2] / q[:, 2:]
+
+
+def test_the_homography_of_an_overlap_extrapolates_to_far_targets():
+    """Fitted on noisy pairs (1 px) of a 80 px wide overlap with 10 % wild pairs, it maps a
+    point 250 px beyond the overlap to within a few px (an aim, not a target: the error
+    grows with the distance from the pairs); its inverse maps it back."""
+    rng = np.random.default_rng(7)
+    pairs = walk_pairs(rng, np.array([300.0, 250.0]), 300, lambda p: through(TRUE_H, p))
+    wild = rng.choice(len(pairs), 30, replace=False)
+    pairs[wild, 2:] = rng.uniform(0, 480, (30, 2))
+    h = fit_homography(pairs[:, :2], pairs[:, 2:])
+    assert len(h) == 9
+    far = (550.0, 300.0)
+    want = through(TRUE_H, np.array([far]))[0]
+    assert np.hypot(*(np.array(map_point(h, far)) - want)) < 8.0
+    back = map_point(invert_homography(h), map_point(h, far))
+    assert np.hypot(back[0] - far[0], back[1] - far[1]) < 1e-6
+    # Beyond the horizon of the map (w <= 0 at v = -1250 - 0.25 u) there is no image point.
+    assert map_point(h, (0.0, -3000.0)) is None
+    # The sign tells the side of the horizon: the same matrix negated sees nothing there.
+    assert map_point(tuple(-x for x in h), far) is None
+
+
+def test_pairs_that_do_not_determine_a_homography_give_none():
+    rng = np.random.default_rng(8)
+    line = np.c_[np.linspace(100, 300, 40), np.full(40, 200.0)]  # a robot driving straight
+    assert fit_homography(line, through(TRUE_H, line)) == ()
+    few = rng.uniform(100, 300, (8, 2))
+    assert fit_homography(few, through(TRUE_H, few)) == ()
+    noise = rng.uniform(100, 300, (60, 2))
+    assert fit_homography(noise, rng.uniform(0, 400, (60, 2))) == ()  # no consistent map
+    assert map_point((), (1.0, 2.0)) is None and invert_homography(()) == ()
+    assert invert_homography((0.0,) * 9) == ()
+
+
+def test_edges_carry_the_overlap_homography_both_ways():
+    rng = np.random.default_rng(9)
+    pairs = walk_pairs(rng, np.array([300.0, 300.0]), 400, lambda p: through(TRUE_H, p))
+    clear = clearance_map(open_mask())
+    (ab, ba), _ = edges_between("7", "8", pairs, clear, clear)
+    assert len(ab.homography) == 9 and len(ba.homography) == 9
+    point = (320.0, 310.0)
+    there = map_point(ab.homography, point)
+    assert np.hypot(*(np.array(there) - through(TRUE_H, np.array([point]))[0])) < 2.0
+    back = map_point(ba.homography, there)
+    assert np.hypot(back[0] - point[0], back[1] - point[1]) < 1e-6
 
 
 def test_minimum_support_and_bad_input():

@@ -4,6 +4,8 @@ The graph: 7 -> 5 -> 4 and 7 -> 8 -> 4 (two handovers either way; 5 wins the tie
 Detections, the controllers' statuses and graph updates are fed by hand with message stamps.
 """
 
+import dataclasses
+
 import pytest
 
 from operators.planner import Planner, PlannerOperatorSettings
@@ -477,3 +479,73 @@ def test_a_stuck_camera_is_not_planned_from_while_another_sees_the_robot():
     out = controller_says(h2, "failed", 3.0, "stuck: no progress")
     [final] = [m for m in of(out, Status) if m.state == "failed"]
     assert failure_reason(final) == "stuck"
+
+
+# Edge 7 -> 5 with the homography u5 = u7 - 100, v5 = v7 - 50: its point (100, 50) in 7 is
+# (0, 0) in 5, and camera 5's next target (60, 10) lies at (160, 60) in camera 7's image.
+SHIFT_7_TO_5 = (1.0, 0.0, -100.0, 0.0, 1.0, -50.0, 0.0, 0.0, 1.0)
+
+
+def aimed_graph():
+    g = graph()
+    edges = tuple(dataclasses.replace(e, homography=SHIFT_7_TO_5)
+                  if (e.src, e.dst) == ("7", "5") else e for e in g.edges)
+    return dataclasses.replace(g, edges=edges)
+
+
+def whole(cam, t, center, half=5.0, size=(640, 480)):
+    """A seen detection with its image size, so the relay can tell a box cut by the border."""
+    u, v = center
+    return Detection(cam=cam, seq=int(t * 10), stamp_ns=int(t * S), seen=True,
+                     bbox=(u - half, v - half, u + half, v + half), center=center,
+                     heading=0.0, score=0.9, width=size[0], height=size[1])
+
+
+def aimed_start(**kw):
+    h = make(early_handover_px=0, **kw)
+    h.send(K.graph_update(), GraphUpdate(aimed_graph()))
+    see(h, 1.0, c7=(50.0, 50.0))
+    out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
+    ack(h, 1.0)
+    return h, out
+
+
+def sight(h, t, c7, c5):
+    out = h.send(K.detection("7"), whole("7", t, c7))
+    out += h.send(K.detection("5"), c5)
+    return out + ack(h, t)
+
+
+def test_a_handover_step_aims_at_the_next_target_and_hands_over_in_the_overlap():
+    h, out = aimed_start()
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v, goal.through) == ("7", 100.0, 50.0, True)
+    assert goal.aim == pytest.approx((160.0, 60.0))  # (60, 10) of camera 5, seen in 7
+    # 40 px short of the point in 7. Camera 5 sees the robot cut by its left border: no.
+    assert of(sight(h, 2.0, (60.0, 50.0), whole("5", 2.0, (4.0, 30.0))), Goal) == []
+    # Whole, but farther from its next target (70.7 px) than the point is (60.8 px): no.
+    assert of(sight(h, 2.5, (60.0, 50.0), whole("5", 2.5, (10.0, 60.0))), Goal) == []
+    # Whole and ahead (41.2 px): camera 5 takes over with the robot far from the point.
+    out = sight(h, 3.0, (60.0, 50.0), whole("5", 3.0, (20.0, 20.0)))
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v) == ("5", 60.0, 10.0)
+    assert goal.aim is None  # edge 5 -> 4 has no homography
+    assert statuses(out) == [("handover", "5", 1)]
+
+
+def test_without_aiming_the_overlap_alone_does_not_hand_over():
+    h, out = aimed_start(aim_through_overlap=False)
+    assert of(out, Goal)[0].aim is None
+    assert of(sight(h, 3.0, (60.0, 50.0), whole("5", 3.0, (20.0, 20.0))), Goal) == []
+
+
+def test_stopped_at_the_end_of_an_aimed_drive_hands_over_to_the_next_camera():
+    """The aimed drive ends where camera 7's floor does: stopped there, the robot is handed
+    over as soon as camera 5 sees it, as at the handover point, even if not ahead of it."""
+    h, _ = aimed_start()
+    assert of(sight(h, 2.0, (150.0, 58.0), det("5", 2.0)), Goal) == []  # 5 sees nothing
+    assert of(controller_says(h, "succeeded", 2.2), Goal) == []  # reached the drive's end
+    out = sight(h, 2.5, (150.0, 58.0), whole("5", 2.5, (50.0, 80.0)))
+    [goal] = of(out, Goal)
+    assert goal.cam == "5"
+    assert statuses(out) == [("handover", "5", 1)]
