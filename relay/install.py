@@ -243,6 +243,16 @@ def apply_overrides(base: T, items: list[str], flag: str) -> T:
     return dataclasses.replace(base, **changes)  # type: ignore[type-var]
 
 
+#: Training settings only the orientation step uses: a change to one retrains the orientation
+#: estimator, not the position detector.
+ORIENTATION_ONLY = ("orientation_steps",)
+
+
+def position_settings(train: TrainSettings) -> dict[str, Any]:
+    """The training settings the position step records and is redone for."""
+    return {k: v for k, v in dataclasses.asdict(train).items() if k not in ORIENTATION_ONLY}
+
+
 def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     positive = {"collect": (collect, ("n_spins", "spin_turns", "spin_rate", "walk_frames",
                                       "walk_speed", "turn_rate", "chunk_frames")),
@@ -255,6 +265,9 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if collect.n_negatives < 0 or collect.boundary_margin_px < 0 or collect.settle_frames < 0:
         raise InstallError("--collect n_negatives, boundary_margin_px, settle_frames: "
                            "must be >= 0")
+    if train.orientation_steps < 0:
+        raise InstallError(f"--train orientation_steps: must be >= 0 (0 = max_steps), got "
+                           f"{train.orientation_steps}")
     if not 0 <= train.val_fraction < 1 or not 0 <= train.neg_share < 1:
         raise InstallError("--train val_fraction and neg_share: must be in [0, 1)")
 
@@ -585,7 +598,7 @@ class Installer:
             train_refiner,
         )
 
-        settings = dataclasses.asdict(self.train)
+        settings = position_settings(self.train)
         inputs = {first: data.entry(first)["outputs"], "position_version": POSITION_VERSION}
         if self.is_done(data, "position", settings, inputs,
                         lambda: checkpoint_output(data.position_path, data.cam)):
@@ -643,11 +656,12 @@ class Installer:
         try:
             odata = orient_data(data.root, self.train.val_fraction,
                                 ck.model.known_background())
-            self.bar("orientation", 0, self.train.max_steps)
+            steps = self.train.orientation_steps or self.train.max_steps
+            self.bar("orientation", 0, steps)
             metrics = {**ck.metrics, **train_orientation(ck.model, odata, self.train,
                                                          self.bar)}
             self.bar.end()
-            self.bar("orientation + spins", 0, max(self.train.max_steps // 2, 1))
+            self.bar("orientation + spins", 0, max(steps // 2, 1))
             metrics.update(train_with_spin_headings(ck.model, data.root, odata, self.train,
                                                     self.bar))
         except RuntimeError as exc:  # too few heading labels for a training + held-out set

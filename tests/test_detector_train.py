@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 import shutil
@@ -174,6 +175,26 @@ def test_orientation_run_that_did_not_learn_is_restarted_and_installs_repeat() -
         states.append(model.orientation.state_dict())
     for name, v in states[0].items():
         assert torch.equal(v, states[1][name]), name
+
+
+def test_orientation_steps_set_the_estimators_budget_alone() -> None:
+    """orientation_steps budgets the orientation runs (the spin stage takes half of it)
+    whatever max_steps says; the position step's recorded settings leave it out, so
+    changing it retrains the estimator only."""
+    from relay.install import InstallError, check_settings, position_settings
+
+    torch.set_num_threads(1)
+    data = _synthetic_orient(60, np.random.default_rng(0))
+    s = TrainSettings(max_steps=3, orientation_steps=5, batch=8, eval_every=1, patience=10,
+                      max_seconds=40)
+    torch.manual_seed(0)
+    out = train_orientation(DetectorModel(DetectorConfig()), data, s, cb=lambda *_: None,
+                            attempts=1)
+    assert out["orientation_steps"] == 5
+    assert position_settings(s) == position_settings(dataclasses.replace(s, orientation_steps=0))
+    assert position_settings(s) != position_settings(dataclasses.replace(s, max_steps=4))
+    with pytest.raises(InstallError, match="orientation_steps"):
+        check_settings(CollectSettings(), dataclasses.replace(s, orientation_steps=-1))
 
 
 class _TruthDetector:
@@ -437,12 +458,13 @@ def test_spin_frames_join_the_orientation_set_with_fitted_headings(world: World,
     model = DetectorModel(DetectorConfig())
     model.set_background(background_image(root))
     walk = orient_data(root, 0.2, model.background_image())
-    s = TrainSettings(max_steps=4, batch=8, eval_every=2, max_seconds=40)
+    s = TrainSettings(max_steps=10, orientation_steps=4, batch=8, eval_every=2,
+                      max_seconds=40)
     before = {k: v.clone() for k, v in model.orientation.state_dict().items()}
     out = train_with_spin_headings(model, root, walk, s, cb=lambda *_: None)
     n_spin = sum(len(np.load(p)["stamp_ns"]) for p in spin_paths[1:])
     assert out["spin_heading_frames"] == n_spin
-    assert out["orientation_spins_steps"] == 2  # half the budget
+    assert out["orientation_spins_steps"] == 2  # half the orientation budget
     assert any(not torch.equal(v, before[k]) for k, v in model.orientation.state_dict().items())
 
     it = iter(np.random.default_rng(9).uniform(-math.pi, math.pi, len(answers)))

@@ -83,6 +83,9 @@ class TrainSettings:
     warmup_steps: int = 50
     weight_decay: float = 1e-4
     max_steps: int = 1500
+    # Steps of the orientation estimator (its spin stage: half as many); 0 = max_steps. Its
+    # steps are the cheapest (small crops), and heading needs more of them than position.
+    orientation_steps: int = 0
     max_seconds: float = 40.0  # s of CPU time of this process per model (see _Loop)
     eval_every: int = 100  # steps
     patience: int = 4  # evaluations without improvement before stopping
@@ -878,7 +881,10 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
     (held-out median error near 90 deg); such a run is started again from other weights, up
     to ``attempts`` runs in all, and the best run is kept. ``restart=False``: one run that
     goes on from the estimator's current weights (the second stage, with spin labels).
+    Each run takes ``s.orientation_steps`` steps (``s.max_steps`` when 0).
     """
+    if s.orientation_steps:
+        s = dataclasses.replace(s, max_steps=s.orientation_steps, orientation_steps=0)
     cfg = model.cfg
     tr = np.nonzero(~data.val)[0]
     val = np.nonzero(data.val)[0]
@@ -934,8 +940,8 @@ def train_with_spin_headings(model: DetectorModel, root: Path, walk: OrientData,
     info: dict[str, float] = {"spin_heading_frames": n_spin}
     if n_spin <= 0:
         return info
-    half = dataclasses.replace(s, max_steps=max(s.max_steps // 2, 1),
-                               max_seconds=s.max_seconds / 2)
+    half = dataclasses.replace(s, max_steps=max((s.orientation_steps or s.max_steps) // 2, 1),
+                               orientation_steps=0, max_seconds=s.max_seconds / 2)
     out = train_orientation(model, data, half, cb, restart=False)
     info.update({k.replace("orientation_", "orientation_spins_"): v for k, v in out.items()})
     return info
