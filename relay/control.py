@@ -80,7 +80,7 @@ class ControllerSettings:
     turn_in_place_rad: float = setting(
         1.0, "heading error (rad) at and above which v = 0 (turn on the spot)")
     full_speed_rad: float = setting(
-        0.35, "heading errors (rad) up to this keep the full speed; v falls cos-shaped from "
+        0.6, "heading errors (rad) up to this keep the full speed; v falls cos-shaped from "
              "here to 0 at turn_in_place_rad")
     clearance_slowdown_px: float = setting(
         20.0, "below this clearance to obstacles v scales down linearly; px (0 = off)")
@@ -90,7 +90,7 @@ class ControllerSettings:
         0.35, "the robot's width across (m; a Kobuki base: 0.35): with its width in the "
               "image it gives the local image scale")
     braking_decel: float = setting(
-        0.3, "deceleration (m/s^2) the goal approach plans with, below the base's limit "
+        0.5, "deceleration (m/s^2) the goal approach plans with, below the base's limit "
              "(Kobuki: about 0.6) so that scale errors do not overshoot; 0 = the linear "
              "slow-down inside slowdown_radius_px")
     latency_s: float = setting(

@@ -28,7 +28,12 @@ the next camera ``n`` when the robot's detected centre in ``c`` is within
 ``handover_radius_px`` of the handover point and ``n`` sees the robot (scoring at least
 ``weak_sighting_ratio`` of ``c``'s score), or already within
 ``early_handover_px`` when ``n`` sees the robot at least as close to its next target as the
-handover point is (cutting the corner the point would make). If ``n`` has not seen
+handover point is (cutting the corner the point would make). Where the edge has a
+homography (``aim_through_overlap``), the step's Goal also carries ``aim``, the next target
+as seen in ``c``'s image: ``c``'s controller drives on past the point towards it, and
+control passes as soon as ``n`` sees the whole robot (box clear of its image border) at
+least that close to its next target, wherever that is, or sees it at all once ``c``'s
+controller has stopped at the end of that drive. If ``n`` has not seen
 it ``handover_timeout_s`` after the robot reached the handover region (or its controller
 stopped there), the handover failed: that edge is excluded and the relay
 re-plans. It also re-plans when a camera on the remaining route becomes unavailable (gone

@@ -1,4 +1,5 @@
 import contextlib
+import json
 import math
 
 import msgpack
@@ -33,7 +34,8 @@ codetections = st.builds(
     seq_a=st.integers(0, 10**6), seq_b=st.integers(0, 10**6), pixel_a=st.tuples(coord, coord),
     pixel_b=st.tuples(coord, coord), score=st.floats(0, 1), skew_ns=st.integers(0, 10**9))
 goals = st.builds(m.Goal, robot=text, cam=text, u=coord, v=coord, goal_id=st.text(max_size=8),
-                  stamp_ns=stamp)
+                  stamp_ns=stamp, through=st.booleans(),
+                  aim=st.none() | st.tuples(coord, coord))
 cmds = st.builds(m.CmdVel, robot=text, v=st.floats(-2, 2), w=st.floats(-5, 5), stamp_ns=stamp,
                  seq=st.integers(0, 10**9), cam=st.text(max_size=4))
 statuses = st.builds(m.Status, robot=text, stamp_ns=stamp, state=st.sampled_from(
@@ -56,8 +58,10 @@ def graphs(draw):
                                 unique=True)))
     pairs = draw(st.lists(st.tuples(st.sampled_from(nodes), st.sampled_from(nodes)),
                           max_size=8, unique=True))
+    homography = st.just(()) | st.tuples(*[st.floats(-100, 100)] * 9)
     edges = tuple(m.HandoverEdge(a, b, (draw(coord), draw(coord)), (draw(coord), draw(coord)),
-                                 draw(st.integers(0, 1000)), draw(st.floats(0, 500)))
+                                 draw(st.integers(0, 1000)), draw(st.floats(0, 500)),
+                                 homography=draw(homography))
                   for a, b in pairs if a != b)
     return m.CameraGraph(nodes=nodes, edges=edges, revision=draw(st.integers(0, 100)))
 
@@ -170,6 +174,13 @@ def test_semantic_validation():
         m.CameraGraph(("7",), (m.HandoverEdge("7", "8", (0, 0), (0, 0)),))
     with pytest.raises(ValueError, match="self-loop"):
         m.HandoverEdge("7", "7", (0, 0), (0, 0))
+    with pytest.raises(ValueError, match="9 entries"):
+        m.HandoverEdge("7", "8", (0, 0), (0, 0), homography=(1.0, 0.0, 0.0))
+    # A graph written before homographies existed still reads, without them.
+    old = m.CameraGraph(("7", "8"), (m.HandoverEdge("7", "8", (1, 2), (3, 4)),))
+    body = json.loads(old.to_json())
+    del body["edges"][0]["homography"]
+    assert m.CameraGraph.from_json(json.dumps(body)) == old
 
 
 @pytest.mark.parametrize("text", ["", "{", "[]", '{"format": "other"}',
