@@ -424,7 +424,10 @@ class Controller:
             return u, v
         clear = clearance_map(free)  # to obstacles and to the image border
         need = min(self.settings.aim_clearance_px, float(clear[round(v), round(u)]))
-        t = np.arange(1, math.floor(length) + 1) / length  # 1 px steps, aim itself last
+        # 1 px steps, aim itself last; past the image's diagonal every step is off it (an
+        # aim near the homography's horizon can be very far away).
+        steps = min(math.floor(length), math.ceil(math.hypot(w, h)))
+        t = np.arange(1, steps + 1) / length
         pu, pv = u + t * (aim[0] - u), v + t * (aim[1] - v)
         col, row = np.round(pu).astype(np.int64), np.round(pv).astype(np.int64)
         inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)

@@ -539,6 +539,8 @@ def test_an_aimed_waypoint_is_driven_on_towards_the_aim_while_the_way_is_clear(m
     h.send(K.goal(ROBOT), aimed("7", 40, 80, (40.0, 900.0), gid="g1#2.0"))
     t = h.operator.target
     assert t.u == pytest.approx(40.0) and 103.0 <= t.v <= 105.0  # 119 is the last row
+    h.send(K.goal(ROBOT), aimed("7", 40, 80, (40.0, 1e12), gid="g1#2.1"))  # far, same way
+    assert h.operator.target.u == pytest.approx(40.0) and 103.0 <= h.operator.target.v <= 105.0
     h.send(K.goal(ROBOT), aimed("7", 12, 60, (-50.0, 60.0), gid="g1#3.0"))
     assert (h.operator.target.u, h.operator.target.v) == (12, 60)  # 9 px from the wall
     off = make(mask_dir, aim_clearance_px=0)
