@@ -11,10 +11,10 @@ does not: the learned parts. Detections are the simulator's truth (centre, image
 box), the drivable masks are the simulator's, and the graph is an oracle: for every pair of
 cameras that both see the whole robot somewhere, an edge both ways at the co-visible floor
 point farthest from obstacles (the paper's rule, on true positions), with the homography
-between the two images fitted on the co-visible points as the graph service fits it on
-co-detections. Everything runs in this process in lockstep (the simulator's fast clock):
-frames of every camera each tick, commands acting 50 ms after they are published, the same
-operators and messages as on the bus.
+between the two images fitted on the co-visible points and those points as the edge's
+cluster, as the graph service does with co-detections. Everything runs in this process in
+lockstep (the simulator's fast clock): frames of every camera each tick, commands acting
+50 ms after they are published, the same operators and messages as on the bus.
 
 Per traversal: time = the controller's stop - the first command that moves the robot
 (turning included; message time, the pre-move computation excluded), pre-move = wall time
@@ -128,8 +128,12 @@ def oracle_graph(world: World, points) -> CameraGraph:
             seen = covisible_centres(world, a, b, both)
             h_ab = fit_homography(seen[:, :2], seen[:, 2:])
             h_ba = invert_homography(h_ab)
-            edges += [HandoverEdge(a, b, pa, pb, len(both), homography=h_ab if h_ba else ()),
-                      HandoverEdge(b, a, pb, pa, len(both), homography=h_ba)]
+            px_a, px_b = (tuple((float(u), float(v)) for u, v in seen[:, k:k + 2])
+                          for k in (0, 2))
+            edges += [HandoverEdge(a, b, pa, pb, len(both), cluster_px=px_a,
+                                   homography=h_ab if h_ba else ()),
+                      HandoverEdge(b, a, pb, pa, len(both), cluster_px=px_b,
+                                   homography=h_ba)]
     return CameraGraph(tuple(ids), tuple(edges), revision=1)
 
 

@@ -77,6 +77,9 @@ class PlannerOperatorSettings:
         _RELAY.aim_through_overlap, "drive on through the overlap towards the next target "
                                     "(the edge's homography) and hand over once the next "
                                     "camera sees the whole robot ahead of the handover point")
+    overlap_px: float = setting(
+        _RELAY.overlap_px, "that early handover only within this distance (px) of one of the "
+                           "edge's co-detections: in the overlap it was learned from")
     success_radius_px: float = setting(
         _RELAY.success_radius_px, "success within this distance of the target (px)")
     handover_timeout_s: float = setting(
@@ -129,7 +132,7 @@ class PlannerOperatorSettings:
         return RelaySettings(
             mode=self.cost, handover_radius_px=self.handover_radius_px,
             early_handover_px=self.early_handover_px,
-            aim_through_overlap=self.aim_through_overlap,
+            aim_through_overlap=self.aim_through_overlap, overlap_px=self.overlap_px,
             success_radius_px=self.success_radius_px,
             handover_timeout_s=self.handover_timeout_s, lost_timeout_s=self.lost_timeout_s,
             locate_timeout_s=self.locate_timeout_s, fresh_s=self.fresh_s,

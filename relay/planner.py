@@ -32,7 +32,8 @@ handover point is (cutting the corner the point would make). Where the edge has 
 homography (``aim_through_overlap``), the step's Goal also carries ``aim``, the next target
 as seen in ``c``'s image: ``c``'s controller drives on past the point towards it, and
 control passes as soon as ``n`` sees the whole robot (box clear of its image border) at
-least that close to its next target, wherever that is, or sees it at all once ``c``'s
+least that close to its next target while the robot is in the overlap the edge was learned
+from (``overlap_px`` of one of its co-detections in ``c``), or sees it at all once ``c``'s
 controller has stopped at the end of that drive. If ``n`` has not seen
 it ``handover_timeout_s`` after the robot reached the handover region (or its controller
 stopped there), the handover failed: that edge is excluded and the relay
@@ -374,6 +375,10 @@ class RelaySettings:
               "at least as close to its next target as the handover point is")
     border_px: float = setting(
         2.0, "a detection box this close to the image edge (px) is cut, not whole")
+    overlap_px: float = setting(
+        20.0, "the robot is in an edge's overlap within this distance (px) of one of the "
+              "edge's co-detections (cluster_px); only there does a sighting by the next "
+              "camera hand over early")
     success_radius_px: float = setting(
         5.0, "success: stopped with the detected centre within this distance of the "
              "target (px)")
@@ -410,7 +415,7 @@ class RelaySettings:
                        "lost_timeout_s", "locate_timeout_s", "fresh_s", "camera_silent_s",
                        "timeout_s", above=0)
         require_finite(self, "settle_s", "ack_timeout_s", "early_handover_px", "border_px",
-                       at_least=0)
+                       "overlap_px", at_least=0)
         if self.max_replans < 0:
             raise ValueError(f"max_replans must be >= 0, got {self.max_replans}")
         if not 0 <= self.weak_sighting_ratio <= 1:
@@ -794,7 +799,8 @@ class Relay:
         # Stopped at the end of an aimed drive (see _aim) counts as at the point.
         at_point = near or (t.aimed and t.handover_wait_since is not None)
         early = (to_point <= self.settings.early_handover_px
-                 or (t.aimed and self._wholly_seen(edge.dst))) and self._ahead_in_next(t, edge)
+                 or (t.aimed and self._in_overlap(edge, here.center)
+                     and self._wholly_seen(edge.dst))) and self._ahead_in_next(t, edge)
         if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
@@ -815,6 +821,14 @@ class Relay:
             return False
         return (self.latest[edge.dst].score
                 >= self.settings.weak_sighting_ratio * self.latest[edge.src].score)
+
+    def _in_overlap(self, edge: HandoverEdge, center: tuple[float, float]) -> bool:
+        """Whether ``center`` (px in the edge's source camera) lies in the overlap the edge
+        was learned from: within ``overlap_px`` of one of its co-detections. Elsewhere a
+        sighting by the next camera (the robot far away, through a doorway, say) is no
+        place to hand over at."""
+        r = self.settings.overlap_px
+        return any(math.dist(center, p) <= r for p in edge.cluster_px)
 
     def _wholly_seen(self, cam: str) -> bool:
         seen = self.latest.get(cam)

@@ -486,9 +486,13 @@ def test_a_stuck_camera_is_not_planned_from_while_another_sees_the_robot():
 SHIFT_7_TO_5 = (1.0, 0.0, -100.0, 0.0, 1.0, -50.0, 0.0, 0.0, 1.0)
 
 
+#: Where cameras 7 and 5 saw the robot at once: u 50-100 along v = 50 in camera 7.
+OVERLAP_7 = tuple((float(u), 50.0) for u in range(50, 101, 5))
+
+
 def aimed_graph():
     g = graph()
-    edges = tuple(dataclasses.replace(e, homography=SHIFT_7_TO_5)
+    edges = tuple(dataclasses.replace(e, homography=SHIFT_7_TO_5, cluster_px=OVERLAP_7)
                   if (e.src, e.dst) == ("7", "5") else e for e in g.edges)
     return dataclasses.replace(g, edges=edges)
 
@@ -525,7 +529,10 @@ def test_a_handover_step_aims_at_the_next_target_and_hands_over_in_the_overlap()
     assert of(sight(h, 2.0, (60.0, 50.0), whole("5", 2.0, (4.0, 30.0))), Goal) == []
     # Whole, but farther from its next target (70.7 px) than the point is (60.8 px): no.
     assert of(sight(h, 2.5, (60.0, 50.0), whole("5", 2.5, (10.0, 60.0))), Goal) == []
-    # Whole and ahead (41.2 px): camera 5 takes over with the robot far from the point.
+    # Whole and ahead, but the robot is outside the overlap in 7 (camera 5 sees it far
+    # away, through a doorway, say): no.
+    assert of(sight(h, 2.8, (60.0, 90.0), whole("5", 2.8, (20.0, 20.0))), Goal) == []
+    # Whole and ahead (41.2 px), in the overlap: camera 5 takes over, 40 px before the point.
     out = sight(h, 3.0, (60.0, 50.0), whole("5", 3.0, (20.0, 20.0)))
     [goal] = of(out, Goal)
     assert (goal.cam, goal.u, goal.v) == ("5", 60.0, 10.0)
