@@ -265,6 +265,9 @@ class CameraState:
     controller: HeadingController = field(default_factory=HeadingController)
     #: (u, v) of the target -> its field, newest last; emptied when the mask changes
     fields: dict[tuple[float, float], Field] = field(default_factory=dict)
+    #: the mask eroded by the planning margin: it does not depend on the goal, so it is made
+    #: once per mask and reused by every field and aim (None: not made yet)
+    eroded: np.ndarray | None = None
 
 
 class Controller:
@@ -317,11 +320,11 @@ class Controller:
                 state.mask = self._query_mask(state.cam)
                 source = self.ctx.keys.info(state.cam)
         except DrivableError as exc:
-            state.mask, state.error = None, str(exc)
+            state.mask, state.error, state.eroded = None, str(exc), None
             state.fields.clear()
             self.ctx.log.warning("camera %s is not controllable: %s", state.cam, exc)
             return False
-        state.error = ""
+        state.error, state.eroded = "", None
         state.fields.clear()
         self.ctx.log.info("camera %s: drivable mask %dx%d loaded from %s", state.cam,
                           state.mask.shape[1], state.mask.shape[0], source)
@@ -461,15 +464,18 @@ class Controller:
         width = state.robot_width if s.robot_margin_share > 0 else None
         if width is not None:
             scaled = RobotWidth(s.robot_margin_share * width.a, s.robot_margin_share * width.b)
-            eroded = erode_for_robot(mask, scaled, s.robot_margin_extra_px)
+            if state.eroded is None:
+                state.eroded = erode_for_robot(mask, scaled, s.robot_margin_extra_px)
             margin = float(scaled.at(v)) + s.robot_margin_extra_px
         elif s.mask_margin_px > 0:
             margin = s.mask_margin_px
-            size = 2 * math.ceil(margin) + 1
-            eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
-                                                               (size, size)))
+            if state.eroded is None:
+                size = 2 * math.ceil(margin) + 1
+                state.eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                                         (size, size)))
         else:
             return mask
+        eroded = state.eroded
         near_goal = np.zeros_like(mask)
         cv2.circle(near_goal, (round(u), round(v)), math.ceil(2 * margin), 255, -1)
         planned = np.where((eroded > 0) | ((near_goal > 0) & (mask > 0)), mask, 0)
