@@ -62,6 +62,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from relay.atomic import write_atomic
 from relay.config import require_finite, setting
 from relay.handover import invert_homography, map_point
@@ -777,14 +779,48 @@ class Relay:
 
     def _aim(self, t: _Traversal) -> tuple[float, float] | None:
         """Where the next step's target lies in the current camera's image, through the
-        edge's homography (None without one, or with ``aim_through_overlap`` off)."""
+        edge's homography, as far towards it as the overlap goes (:meth:`_overlap_end`);
+        None without a homography, or with ``aim_through_overlap`` off."""
         assert t.route is not None
         if not self.settings.aim_through_overlap:
             return None
         edge = t.route.edges[t.step]
         nxt = t.route.steps((t.goal.u, t.goal.v))[t.step + 1]
         point = map_point(invert_homography(edge.homography), (nxt.u, nxt.v))
-        return None if point is None else (round(point[0], 2), round(point[1], 2))
+        if point is None:
+            return None
+        point = self._overlap_end(edge, point)
+        return round(point[0], 2), round(point[1], 2)
+
+    def _overlap_end(self, edge: HandoverEdge, aim: tuple[float, float]
+                     ) -> tuple[float, float]:
+        """The last point on the way from the handover point towards ``aim`` that is still
+        in the edge's overlap (``overlap_px`` of one of its co-detections), or ``aim`` when
+        the edge has none. Past the overlap the robot would only drive away from where the
+        next camera can take over (beside a doorway that the next camera's path leads
+        back through, say)."""
+        if not edge.cluster_px:
+            return aim
+        start = np.asarray(edge.src_px, np.float64)
+        way = np.asarray(aim, np.float64) - start
+        length = float(np.hypot(*way))
+        if length < 1.0:
+            return aim
+        steps = min(math.floor(length), 2000)  # 1 px steps (an aim can be far off the image)
+        cluster = np.asarray(edge.cluster_px, np.float64)
+        r2 = self.settings.overlap_px ** 2
+        last = start
+        for first in range(0, steps + 1, 64):  # in chunks: the way usually leaves soon
+            k = np.arange(first, min(first + 64, steps + 1))
+            points = start + k[:, None] / length * way
+            near = ((points[:, None, :] - cluster[None]) ** 2).sum(-1).min(1) <= r2
+            out = np.flatnonzero(~near)
+            if len(out):
+                if out[0] > 0:
+                    last = points[out[0] - 1]
+                break
+            last = points[-1]
+        return float(last[0]), float(last[1])
 
     def _check_handover(self, t: _Traversal) -> list[Message]:
         assert t.route is not None

@@ -5,6 +5,7 @@ Detections, the controllers' statuses and graph updates are fed by hand with mes
 """
 
 import dataclasses
+import math
 
 import pytest
 
@@ -524,7 +525,11 @@ def test_a_handover_step_aims_at_the_next_target_and_hands_over_in_the_overlap()
     h, out = aimed_start()
     [goal] = of(out, Goal)
     assert (goal.cam, goal.u, goal.v, goal.through) == ("7", 100.0, 50.0, True)
-    assert goal.aim == pytest.approx((160.0, 60.0))  # (60, 10) of camera 5, seen in 7
+    # (60, 10) of camera 5 is (160, 60) in 7; the aim stops where the overlap does, 20 px
+    # (overlap_px) past its last co-detection (100, 50), on the way there.
+    d = math.hypot(60.0, 10.0)
+    assert goal.aim == pytest.approx((100.0 + 20.0 * 60.0 / d, 50.0 + 20.0 * 10.0 / d),
+                                     abs=1.0)
     # 40 px short of the point in 7. Camera 5 sees the robot cut by its left border: no.
     assert of(sight(h, 2.0, (60.0, 50.0), whole("5", 2.0, (4.0, 30.0))), Goal) == []
     # Whole, but farther from its next target (70.7 px) than the point is (60.8 px): no.
@@ -556,3 +561,13 @@ def test_stopped_at_the_end_of_an_aimed_drive_hands_over_to_the_next_camera():
     [goal] = of(out, Goal)
     assert goal.cam == "5"
     assert statuses(out) == [("handover", "5", 1)]
+
+
+def test_without_co_detections_the_aim_is_the_next_target_itself():
+    h = make(early_handover_px=0)
+    g = aimed_graph()
+    edges = tuple(dataclasses.replace(e, cluster_px=()) for e in g.edges)
+    h.send(K.graph_update(), GraphUpdate(dataclasses.replace(g, edges=edges)))
+    see(h, 1.0, c7=(50.0, 50.0))
+    out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
+    assert of(out, Goal)[0].aim == pytest.approx((160.0, 60.0))
