@@ -371,7 +371,7 @@ class RelaySettings:
               "next camera sees the robot at least as close to its next target as the "
               "handover point is (0 = off)")
     aim_through_overlap: bool = setting(
-        True, "give a handover step's controller the next target as seen in its image (the "
+        False, "give a handover step's controller the next target as seen in its image (the "
               "edge's homography), so it drives on through the overlap towards it; the "
               "handover is then made as soon as the next camera sees the whole robot "
               "at least as close to its next target as the handover point is")

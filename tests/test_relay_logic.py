@@ -507,7 +507,7 @@ def whole(cam, t, center, half=5.0, size=(640, 480)):
 
 
 def aimed_start(**kw):
-    h = make(early_handover_px=0, **kw)
+    h = make(early_handover_px=0, **{"aim_through_overlap": True, **kw})
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
     out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
@@ -546,7 +546,7 @@ def test_a_handover_step_aims_at_the_next_target_and_hands_over_in_the_overlap()
 
 
 def test_without_aiming_the_overlap_alone_does_not_hand_over():
-    h, out = aimed_start(aim_through_overlap=False)
+    h, out = aimed_start(aim_through_overlap=False)  # the default
     assert of(out, Goal)[0].aim is None
     assert of(sight(h, 3.0, (60.0, 50.0), whole("5", 3.0, (20.0, 20.0))), Goal) == []
 
@@ -564,7 +564,7 @@ def test_stopped_at_the_end_of_an_aimed_drive_hands_over_to_the_next_camera():
 
 
 def test_without_co_detections_the_aim_is_the_next_target_itself():
-    h = make(early_handover_px=0)
+    h = make(early_handover_px=0, aim_through_overlap=True)
     g = aimed_graph()
     edges = tuple(dataclasses.replace(e, cluster_px=()) for e in g.edges)
     h.send(K.graph_update(), GraphUpdate(dataclasses.replace(g, edges=edges)))
