@@ -373,8 +373,9 @@ class RelaySettings:
     aim_through_overlap: bool = setting(
         False, "give a handover step's controller the next target as seen in its image (the "
               "edge's homography), so it drives on through the overlap towards it; the "
-              "handover is then made as soon as the next camera sees the whole robot "
-              "at least as close to its next target as the handover point is")
+              "handover is then made as soon as the next camera sees the whole robot, "
+              "in the overlap, at least as close to its next target as the handover "
+              "point is")
     border_px: float = setting(
         2.0, "a detection box this close to the image edge (px) is cut, not whole")
     overlap_px: float = setting(
@@ -807,14 +808,11 @@ class Relay:
         if length < 1.0:
             return aim
         steps = min(math.floor(length), 2000)  # 1 px steps (an aim can be far off the image)
-        cluster = np.asarray(edge.cluster_px, np.float64)
-        r2 = self.settings.overlap_px ** 2
         last = start
         for first in range(0, steps + 1, 64):  # in chunks: the way usually leaves soon
             k = np.arange(first, min(first + 64, steps + 1))
             points = start + k[:, None] / length * way
-            near = ((points[:, None, :] - cluster[None]) ** 2).sum(-1).min(1) <= r2
-            out = np.flatnonzero(~near)
+            out = np.flatnonzero(~self._near_cluster(edge, points))
             if len(out):
                 if out[0] > 0:
                     last = points[out[0] - 1]
@@ -860,11 +858,18 @@ class Relay:
 
     def _in_overlap(self, edge: HandoverEdge, center: tuple[float, float]) -> bool:
         """Whether ``center`` (px in the edge's source camera) lies in the overlap the edge
-        was learned from: within ``overlap_px`` of one of its co-detections. Elsewhere a
-        sighting by the next camera (the robot far away, through a doorway, say) is no
-        place to hand over at."""
-        r = self.settings.overlap_px
-        return any(math.dist(center, p) <= r for p in edge.cluster_px)
+        was learned from. Elsewhere a sighting by the next camera (the robot far away,
+        through a doorway, say) is no place to hand over at."""
+        return bool(self._near_cluster(edge, np.asarray([center], np.float64))[0])
+
+    def _near_cluster(self, edge: HandoverEdge, points: np.ndarray) -> np.ndarray:
+        """Per point (rows u, v px in the source camera): within ``overlap_px`` of one of
+        the edge's co-detections (all False for an edge without them)."""
+        if not edge.cluster_px:
+            return np.zeros(len(points), bool)
+        cluster = np.asarray(edge.cluster_px, np.float64)
+        d2 = ((points[:, None, :] - cluster[None]) ** 2).sum(-1).min(1)
+        return d2 <= self.settings.overlap_px ** 2
 
     def _wholly_seen(self, cam: str) -> bool:
         seen = self.latest.get(cam)
