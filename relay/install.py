@@ -488,6 +488,7 @@ class Installer:
                         lambda: walk_outputs(data, self.collect.walk_frames)):
             return data.entry("walk")["summary"]
         self._start_walk(data, settings, inputs)
+        self._threads()  # the walk's detector too: parallel installs must not oversubscribe
         t0 = time.perf_counter()
         ck = load_checkpoint(data.position_path)
         summary = collect_walk(self.world(), cam, data.root, Detector(ck.model, cam),
@@ -501,7 +502,7 @@ class Installer:
 
     def _walk_settings(self) -> dict[str, Any]:
         keys = ("walk_frames", "walk_speed", "turn_rate", "boundary_margin_px", "coverage_bias",
-                "settle_frames", "chunk_frames", "seed")
+                "coverage_by_floor", "settle_frames", "chunk_frames", "seed")
         return {k: getattr(self.collect, k) for k in keys}
 
     def _start_walk(self, data: CameraData, settings: dict[str, Any], inputs: Any) -> None:
@@ -1051,7 +1052,7 @@ def network_walk(bus: Any, keys: Any, cam: str, robot: str, root: Path, detector
                 raise InstallError(f"camera {cam}: frame {f.seq} is not a {boundary.shape[1]}x"
                                    f"{boundary.shape[0]} px JPEG")
             o = detector.detect(img, with_heading=False)
-            v, w = walker.command(o.seen, o.center)
+            v, w = walker.command(o.seen, o.center, o.bbox)
             if walker.unseen > 10 * fps:  # out of sight for long: hold it for the installer
                 if held == 0:
                     say(f"camera {cam}: robot not seen for 10 s; bring it back into view")

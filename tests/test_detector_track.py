@@ -118,6 +118,8 @@ def test_opposite_mass_gates_the_flip():
     ({"max_gap_s": math.nan}, "max_gap_s"),
     ({"motion_gate_deg": 120.0}, "motion_gate_deg"),
     ({"motion_window_s": -1.0}, "motion_window_s"),
+    ({"motion_weight": 1.5}, "motion_weight"),
+    ({"motion_weight": math.nan}, "motion_weight"),
 ])
 def test_bad_settings_are_rejected(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -156,19 +158,22 @@ def test_motion_settles_front_back_even_on_a_new_track():
     assert all(angle_err(o.heading, truth) > 3 for o in raw)
 
 
-def test_while_moving_a_close_estimate_is_kept_and_a_far_one_replaced_by_the_motion():
+@pytest.mark.parametrize("weight", [0.0, 0.3, 1.0])
+def test_while_moving_a_close_estimate_is_blended_with_the_motion_and_a_far_one_replaced(
+        weight):
     truth = -0.7
     centres = drive(truth, 20, speed_px_s=40.0, noise_px=0.3, seed=1)
-    # Alternating: 8 deg off (kept: sharper than the lagging motion while turning), 50 deg
-    # off (a bad estimate: replaced), and 180 + 8 deg off (front/back settled, then kept).
+    # Alternating: 8 deg off (blended: weight 0 keeps it, 1 takes the motion), 50 deg off
+    # (a bad estimate: replaced by the motion), and 180 + 8 deg off (front/back settled,
+    # then blended like the first).
     offsets = [math.radians(d) for d in (8, 50, 188)] * 7
-    track = HeadingTrack(HeadingTrackSettings(motion_gate_deg=20.0))
+    track = HeadingTrack(HeadingTrackSettings(motion_gate_deg=20.0, motion_weight=weight))
     out = [track.update(k * DT, truth + offsets[k], None, c) for k, c in enumerate(centres)]
     moving = [(k, o) for k, o in enumerate(out) if o.action == "motion"]
     assert len(moving) >= 15
     for k, o in moving:
-        want = 8.0 if k % 3 != 1 else 0.0  # the motion direction itself: ~truth
-        assert abs(math.degrees(angle_err(o.heading, truth)) - want) < 3, (k, o)
+        want = 8.0 * (1 - weight) if k % 3 != 1 else 0.0  # the motion direction: ~truth
+        assert abs(math.degrees(angle_err(o.heading, truth)) - want) < 1.5, (k, o)
 
 
 def test_turning_in_place_gives_no_motion_cue():

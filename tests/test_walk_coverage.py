@@ -23,7 +23,8 @@ def region() -> np.ndarray:
     return mask
 
 
-def walk(bias: float, yaw_sign: int, seed: int, frames: int = 3000) -> tuple[float, int]:
+def walk(bias: float, yaw_sign: int, seed: int, frames: int = 3000,
+         px_per_m: float = PX_PER_M) -> tuple[float, int]:
     """(share of the region's 20 px cells visited, the walker's yaw votes)."""
     mask = region()
     s = CollectSettings(coverage_bias=bias)
@@ -34,8 +35,8 @@ def walk(bias: float, yaw_sign: int, seed: int, frames: int = 3000) -> tuple[flo
     for _ in range(frames):
         lin, ang = walker.command(True, (u, v))
         heading += yaw_sign * ang / FPS
-        u += lin * PX_PER_M / FPS * math.cos(heading)
-        v += lin * PX_PER_M / FPS * math.sin(heading)
+        u += lin * px_per_m / FPS * math.cos(heading)
+        v += lin * px_per_m / FPS * math.sin(heading)
         u, v = min(max(u, 0.0), 399.0), min(max(v, 0.0), 299.0)  # walls stop the toy robot
         if mask[int(v), int(u)]:
             visited.add((int(v) // 20, int(u) // 20))
@@ -50,3 +51,79 @@ def test_aimed_turns_cover_more_of_the_region_than_random_ones(yaw_sign):
     assert np.mean([a for a, _ in aimed]) > np.mean([r for r, _ in random_]) + 0.05
     # It learnt how turns show in this image, from its own turns.
     assert all(np.sign(votes) == yaw_sign for _, votes in aimed)
+
+
+@pytest.mark.parametrize("yaw_sign", [-1, 1])
+def test_a_slow_moving_image_still_teaches_how_turns_show(yaw_sign):
+    # 1.2 px per frame: three frames after a turn are too few to tell the new direction,
+    # so the walker waits for more; its early random turns are ones whose sign shows.
+    assert all(np.sign(walk(0.7, yaw_sign, seed, frames=1500, px_per_m=40.0)[1]) == yaw_sign
+               for seed in range(4))
+
+
+# A pinhole camera looking along the floor: floor (x, y) m, y the depth; the far half of
+# the floor is a thin band at the top of the image.
+FOCAL_PX, CAM_HEIGHT_M, HORIZON_V, ROBOT_HEIGHT_M = 300.0, 1.0, 40.0, 0.4
+FLOOR_X, FLOOR_Y = (-2.0, 2.0), (1.0, 7.0)
+
+
+def project(x: float, y: float) -> tuple[float, float]:
+    return 200.0 + FOCAL_PX * x / y, HORIZON_V + FOCAL_PX * CAM_HEIGHT_M / y
+
+
+def floor_region() -> np.ndarray:
+    mask = np.zeros((340, 400), np.uint8)
+    corners = [project(x, y) for x, y in ((FLOOR_X[0], FLOOR_Y[0]), (FLOOR_X[1], FLOOR_Y[0]),
+                                          (FLOOR_X[1], FLOOR_Y[1]), (FLOOR_X[0], FLOOR_Y[1]))]
+    import cv2
+
+    cv2.fillPoly(mask, [np.round(corners).astype(np.int32)], 1)
+    return mask
+
+
+def floor_walk(by_floor: bool, seed: int, frames: int = 3000) -> float:
+    """Share of the walk's frames on the far half of the floor (depth over 4 m), which is
+    half the floor but a tenth of the image region."""
+    mask = floor_region()
+    s = CollectSettings(coverage_bias=0.9, coverage_by_floor=by_floor)
+    walker = _Walker(mask, s, FPS, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 100)
+    x, y, yaw = 0.0, 2.0, float(rng.uniform(-math.pi, math.pi))
+    far = 0
+    for _ in range(frames):
+        u, v = project(x, y)
+        h = FOCAL_PX * ROBOT_HEIGHT_M / y  # the detected box shrinks with depth
+        lin, ang = walker.command(True, (u, v), (u - h / 2, v - h, u + h / 2, v))
+        yaw += ang / FPS
+        x = min(max(x + lin / FPS * math.cos(yaw), FLOOR_X[0] - 0.3), FLOOR_X[1] + 0.3)
+        y = min(max(y + lin / FPS * math.sin(yaw), FLOOR_Y[0] - 0.3), FLOOR_Y[1] + 0.3)
+        far += y > (FLOOR_Y[0] + FLOOR_Y[1]) / 2
+    return far / frames
+
+
+def test_turns_aimed_by_floor_area_drive_more_on_the_far_floor_than_by_image_area():
+    by_floor = [floor_walk(True, seed) for seed in range(4)]
+    by_image = [floor_walk(False, seed) for seed in range(4)]
+    assert np.mean(by_floor) > np.mean(by_image) + 0.05, (by_floor, by_image)
+
+
+def test_the_box_scale_model_is_linear_in_the_pixel_and_waits_for_enough_boxes():
+    from relay.detector.collect import SCALE_MIN_BOXES, BoxScale
+
+    scale = BoxScale()
+    u, v = np.array([100.0, 300.0]), np.array([60.0, 300.0])
+    seen = []
+    for k in range(SCALE_MIN_BOXES):
+        cu, cv = 50.0 + 10.0 * k, 80.0 + 7.0 * (k % 9)
+        h = 0.2 * (cv - HORIZON_V) + 0.01 * cu  # a rolled camera: u matters a little
+        seen.append(h)
+        assert scale.heights(u, v) is None  # not before SCALE_MIN_BOXES boxes
+        scale.add((cu, cv), (cu - h / 2, cv - h, cu + h / 2, cv))
+    got = scale.heights(u, v)
+    assert got is not None
+    # Inside the range of heights seen it is the plane; beyond it clipped to 2x the most.
+    assert got[0] == pytest.approx(0.2 * (60.0 - HORIZON_V) + 0.01 * 100.0, rel=1e-6)
+    assert 2 * max(seen) < 0.2 * (300.0 - HORIZON_V) + 0.01 * 300.0
+    assert got[1] == pytest.approx(2 * max(seen), rel=1e-9)
+    scale.add((0.0, 0.0), (0.0, math.nan, 1.0, 1.0))  # a box without a height is ignored
+    assert scale.n == SCALE_MIN_BOXES

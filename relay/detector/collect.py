@@ -66,6 +66,9 @@ class CollectSettings:
     # random): a purely random walk keeps to some parts of a view and leaves the robot
     # unseen (unlabelled) elsewhere, e.g. far up the image. 0 = the paper's random turns.
     coverage_bias: float = 0.7
+    # Aim those turns by floor area, not image area: the far part of a view is a sliver of
+    # the image but much of the floor (the detected box size gives the scale).
+    coverage_by_floor: bool = True
     chunk_frames: int = 200  # walk frames per chunk file
     seed: int = 0
 
@@ -94,9 +97,11 @@ def pack_jpegs(frames: list[np.ndarray], quality: int) -> dict[str, np.ndarray]:
     return {"jpeg": data, "jpeg_off": off}
 
 
-def unpack_jpegs(chunk: Any) -> list[np.ndarray]:
+def unpack_jpegs(chunk: Any, which: Any = None) -> list[np.ndarray]:
+    """The chunk's frames decoded: all of them, or those of the indices ``which``."""
     data, off = chunk["jpeg"], chunk["jpeg_off"]
-    return [cv2.imdecode(data[off[i]:off[i + 1]], cv2.IMREAD_COLOR) for i in range(len(off) - 1)]
+    idx = range(len(off) - 1) if which is None else which
+    return [cv2.imdecode(data[off[i]:off[i + 1]], cv2.IMREAD_COLOR) for i in idx]
 
 
 def chunks(root: Path, kind: str) -> list[Path]:
@@ -338,6 +343,41 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
 
 
 COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
+YAW_SIGN_MAX_RAD = 2.6  # a turn this large or larger shows no clear sign in the image
+YAW_TEACHING_MAX_RAD = 2.45  # random turns stay below this until the sign is known
+SCALE_MIN_BOXES = 30  # detections before the box-size model weights cells by floor area
+SCALE_PIXEL_STEP = 4  # every 4th region pixel (each way) sums a cell's floor area
+
+
+class BoxScale:
+    """Detected box height as a plane over the image, h ~ a*u + b*v + c, fitted on the
+    walk's own detections (running least squares): over a flat floor the image scale of a
+    ground point is linear in its pixel (it vanishes on the horizon line), so the floor
+    area one pixel shows is ~ 1 / h^2. No calibration: the detections are the ruler."""
+
+    def __init__(self) -> None:
+        self.xtx = np.zeros((3, 3))
+        self.xty = np.zeros(3)
+        self.n = 0
+        self.h_lo, self.h_hi = math.inf, 0.0
+
+    def add(self, center: tuple[float, float], box: Any) -> None:
+        h = float(box[3]) - float(box[1])
+        if not (math.isfinite(h) and h > 0):
+            return
+        x = np.array([center[0], center[1], 1.0])
+        self.xtx += np.outer(x, x)
+        self.xty += x * h
+        self.n += 1
+        self.h_lo, self.h_hi = min(self.h_lo, h), max(self.h_hi, h)
+
+    def heights(self, u: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+        """Predicted box heights (px) at pixels, clipped to half/twice the heights seen;
+        None until enough detections (or too little spread) make the plane well posed."""
+        if self.n < SCALE_MIN_BOXES or np.linalg.cond(self.xtx) > 1e12:
+            return None
+        a, b, c = np.linalg.solve(self.xtx, self.xty)
+        return np.clip(a * u + b * v + c, 0.5 * self.h_lo, 2.0 * self.h_hi)
 
 
 class _Walker:
@@ -357,6 +397,8 @@ class _Walker:
         self.visits = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS), np.int64)
         self.cell_free = np.zeros_like(self.visits, bool)
         self.cell_centre = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS, 2))
+        self.sample_uv: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self.sample_cell = np.zeros(0, np.int64)
         if self.box is not None:
             rows, cols = self._cell(uu, vv)
             cell = (rows * COVERAGE_CELLS + cols).ravel()
@@ -367,6 +409,11 @@ class _Walker:
             for axis, coord in enumerate((uu, vv)):  # mean pixel of each cell
                 sums = np.bincount(cell, weights=coord, minlength=COVERAGE_CELLS ** 2)
                 centre[free, axis] = sums[free] / n[free]
+            # A sample of the region's pixels and their cells, for the floor-area weights.
+            pick = (uu % SCALE_PIXEL_STEP == 0) & (vv % SCALE_PIXEL_STEP == 0)
+            self.sample_uv = (uu[pick].astype(float), vv[pick].astype(float))
+            self.sample_cell = cell[pick]
+        self.scale = BoxScale()
         self.track: list[tuple[float, float]] = []  # centres while driving straight
         # How a turn shows in the image: +1 or -1 per observed turn (image direction change
         # over commanded angle), summed; a camera looking down gives -1, a mirrored one +1.
@@ -397,7 +444,7 @@ class _Walker:
         before, angle = self.before_turn
         self.before_turn = None
         change = math.remainder(now - before, 2 * math.pi)
-        if 0.5 < abs(angle) < 2.6 and abs(change) > 0.3:  # near 180 deg the sign is unclear
+        if 0.5 < abs(angle) < YAW_SIGN_MAX_RAD and abs(change) > 0.3:  # near 180 deg unclear
             self.yaw_votes += 1 if (change > 0) == (angle > 0) else -1
 
     def _aimed_turn(self, center: tuple[float, float]) -> float | None:
@@ -407,13 +454,23 @@ class _Walker:
         now = self._direction()
         if self.box is None or now is None or self.yaw_votes == 0 or not self.cell_free.any():
             return None
-        weight = np.where(self.cell_free, 1.0 / (1.0 + self.visits), 0.0)
+        weight = np.where(self.cell_free, self._cell_area() / (1.0 + self.visits), 0.0)
         k = int(self.rng.choice(weight.size, p=(weight / weight.sum()).ravel()))
         tu, tv = self.cell_centre.reshape(-1, 2)[k]
         want = math.atan2(tv - center[1], tu - center[0])
         delta = math.remainder(want - now, 2 * math.pi)
         sign = 1.0 if self.yaw_votes > 0 else -1.0  # image change = sign * robot angle
         return sign * delta + float(self.rng.uniform(-0.3, 0.3))  # noise: still random
+
+    def _cell_area(self) -> np.ndarray | float:
+        """Each cell's share of the region's floor area, relative (1 everywhere until the
+        box-size model is known or when weighting by image area)."""
+        h = self.scale.heights(*self.sample_uv) if self.s.coverage_by_floor else None
+        if h is None or not len(h):
+            return 1.0
+        area = np.bincount(self.sample_cell, weights=1.0 / h ** 2,
+                           minlength=COVERAGE_CELLS ** 2).reshape(self.visits.shape)
+        return area / area[self.cell_free].mean()
 
     def inside(self, c: tuple[float, float]) -> bool:
         h, w = self.b.shape
@@ -427,12 +484,16 @@ class _Walker:
         self.grace = round(1.5 * self.fps)
         self.straight_for = 0
 
-    def command(self, seen: bool, center: tuple[float, float] | None) -> tuple[float, float]:
-        """(v, w) for the next frame interval given this frame's detection."""
+    def command(self, seen: bool, center: tuple[float, float] | None,
+                box: Any = None) -> tuple[float, float]:
+        """(v, w) for the next frame interval given this frame's detection (its box, when
+        given, teaches the walker the image scale for :attr:`CollectSettings.coverage_by_floor`)."""
         self.unseen = 0 if seen else self.unseen + 1
         if seen and center is not None and self.box is not None:
             row, col = self._cell(center[0], center[1])
             self.visits[int(row), int(col)] += 1
+            if box is not None:
+                self.scale.add(center, box)
         if self.turn_left > 0:
             self.turn_left -= 1
             return 0.0, self.turn_w
@@ -448,8 +509,12 @@ class _Walker:
                 angle = aimed
             elif lost:  # it drove out of sight: turn round and come back the way it went
                 angle = (math.pi + self.rng.uniform(-0.3, 0.3)) * self.rng.choice([-1, 1])
-            else:  # a random turn, biased to turn away (90..270 deg) so the walk goes on
-                angle = self.rng.uniform(math.pi / 2, 3 * math.pi / 2) * self.rng.choice([-1, 1])
+            else:  # a random turn, biased to turn away (90..270 deg) so the walk goes on;
+                # until a turn has shown how turns look in the image, one of 90..140 deg,
+                # whose sign the image shows (near 180 deg it does not): the aimed turns
+                # need it, and a view with long straight runs has few turns to learn from.
+                top = 3 * math.pi / 2 if self.yaw_votes else YAW_TEACHING_MAX_RAD
+                angle = self.rng.uniform(math.pi / 2, top) * self.rng.choice([-1, 1])
             direction = self._direction()
             self.before_turn = None if direction is None else (direction, float(angle))
             self.track.clear()
@@ -460,7 +525,7 @@ class _Walker:
         if seen and center is not None and self.straight_for > self.s.settle_frames:
             self.track.append(center)
             del self.track[:-10]  # the last second of straight driving
-            if len(self.track) == 3:
+            if self.before_turn is not None:  # until the direction after the turn shows
                 self._learn_yaw_sign()
         return self.s.walk_speed, 0.0
 
@@ -547,7 +612,7 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     for i in range(n_new):
         frame = world.render(cam)
         o = detector.detect(jpeg_roundtrip(frame, q), with_heading=False)
-        v, w = walker.command(o.seen, o.center)
+        v, w = walker.command(o.seen, o.center, o.bbox)
         straight = w == 0.0 and walker.straight_for > s.settle_frames
         t = world.truth(cam)  # scoring the detections only (summary), never acted on
         if o.seen and t.visible and t.center is not None:

@@ -25,12 +25,15 @@ over time tells such a flip from a real change:
   the centres of the last ``motion_window_s`` gives it when the robot moved at least
   ``min_motion_px`` in that time. The robot drives forwards (the relay's controller and
   the install walk do), so that direction settles front/back outright. The published
-  heading is then the (front/back-corrected) estimate when it is within
-  ``motion_gate_deg`` of the motion direction, else the motion direction: the estimate is
-  the sharper of the two where the estimator is good (the fitted direction lags while
-  the robot turns), the motion where it is not (parts of the view the install's walk did
-  not reach). A robot standing or turning in place gives no motion direction and is
-  tracked from the estimator alone, as above.
+  heading is then a blend of the (front/back-corrected) estimate and the motion direction,
+  ``motion_weight`` of the way towards the motion, when the two are within
+  ``motion_gate_deg``; else the motion direction alone. Neither cue is the better one
+  everywhere: the estimate is sharper where the estimator is good (the fitted direction
+  lags while the robot turns), the motion where it is not (parts of the view the
+  install's walk did not reach); their errors are largely independent, so the blend beats
+  either alone on held-out frames (``benchmarks/eval_detector.py``). A robot standing or
+  turning in place gives no motion direction and is tracked from the estimator alone, as
+  above.
 
 Pure logic: no transport, no torch. Angles are radians (image heading, atan2(dv, du)),
 stamps seconds.
@@ -73,8 +76,11 @@ class HeadingTrackSettings:
         2.0, "the direction of motion counts once the robot moved this far in the window "
              "(px)")
     motion_gate_deg: float = setting(
-        30.0, "while moving, an estimate further than this from the direction of motion "
+        45.0, "while moving, an estimate further than this from the direction of motion "
               "is replaced by that direction (deg)")
+    motion_weight: float = setting(
+        0.3, "while moving, an estimate within the gate is moved this share of the way "
+             "towards the direction of motion (0: the estimate, 1: the motion)")
 
     def __post_init__(self) -> None:
         require_finite(self, "max_turn_rate", "max_gap_s", above=0)
@@ -85,6 +91,9 @@ class HeadingTrackSettings:
         if not 0 <= self.min_opposite_mass <= 1:
             raise ValueError(f"min_opposite_mass must be in [0, 1], got "
                              f"{self.min_opposite_mass}")
+        require_finite(self, "motion_weight")
+        if not 0 <= self.motion_weight <= 1:
+            raise ValueError(f"motion_weight must be in [0, 1], got {self.motion_weight}")
         require_finite(self, "motion_window_s", at_least=0)
         require_finite(self, "min_motion_px", above=0)
         if not 0 < self.motion_gate_deg <= 90:
@@ -186,11 +195,14 @@ class HeadingTrack:
 
     def _with_motion(self, stamp: float, measured: float, direction: float
                      ) -> TrackedHeading:
-        """The estimate, front/back settled by the motion, or the motion direction."""
+        """The estimate, front/back settled by the motion and blended with it, or the
+        motion direction."""
+        s = self.settings
         front = measured if abs(wrap(measured - direction)) <= math.pi / 2 else wrap(
             measured + math.pi)
-        gate = math.radians(self.settings.motion_gate_deg)
-        out = front if abs(wrap(front - direction)) <= gate else direction
+        off = wrap(front - direction)
+        out = (wrap(direction + (1 - s.motion_weight) * off)
+               if abs(off) <= math.radians(s.motion_gate_deg) else direction)
         confident = self.confident
         self.heading, self.stamp = out, stamp
         # The motion confirms the track: it may correct flips once the robot stops.
