@@ -67,8 +67,10 @@ class CollectSettings:
     # unseen (unlabelled) elsewhere, e.g. far up the image. 0 = the paper's random turns.
     coverage_bias: float = 0.7
     # Aim those turns by floor area, not image area: the far part of a view is a sliver of
-    # the image but much of the floor (the detected box size gives the scale).
-    coverage_by_floor: bool = True
+    # the image but much of the floor (the detected box height gives the scale). Off by
+    # default: it helped one camera and hurt two (eval_detector.py), the box height being a
+    # poor scale where the camera sees the robot's mast.
+    coverage_by_floor: bool = False
     chunk_frames: int = 200  # walk frames per chunk file
     seed: int = 0
 
