@@ -119,6 +119,20 @@ class ControllerOperatorSettings:
     motion_override_deg: float = setting(
         45.0, "use the heading from motion instead of the detector's when they differ by "
               "more than this (deg): a front/back confusion or a bad estimate far away")
+    probe_after_s: float = setting(
+        3.0, "when the robot has come no closer for this long without driving forward (s, "
+             "message time), drive it straight ahead slowly for probe_s: the way it moves "
+             "is its heading, where an estimator wrong at this place keeps it turning on "
+             "the spot; 0 = off")
+    probe_s: float = setting(1.0, "length of a forward probe (s, message time)")
+    probe_speed: float = setting(0.1, "linear speed of a forward probe (m/s)")
+    probe_clearance_widths: float = setting(
+        0.6, "probe only where the planning mask's clearance at the robot is at least this "
+             "many robot widths (it moves a few cm in a direction not yet known)")
+    offset_radius_px: float = setting(
+        60.0, "a heading correction learnt from motion (the estimate was more than "
+              "motion_override_deg off) applies to the detector's headings within this "
+              "distance of where it was learnt, turning on the spot included (px)")
     heading_gain: float = setting(
         0.5, "weight of a detection's heading against the heading predicted from the last "
              "one and the commanded turn rate (1 = the detection's alone)")
@@ -131,6 +145,9 @@ class ControllerOperatorSettings:
     kp: float = setting(_CTRL.kp, "proportional gain (rad/s of w per rad of heading error)")
     kd: float = setting(_CTRL.kd, "derivative gain (rad/s of w per rad/s of error rate)")
     goal_radius_px: float = setting(_CTRL.goal_radius_px, "reached within this distance (px)")
+    rejoin_px: float = setting(_CTRL.rejoin_px, "a robot just off the planning mask or the "
+                                                "image drives back onto it from this close "
+                                                "(px, or half its width; 0 = off)")
     slowdown_radius_px: float = setting(
         _CTRL.slowdown_radius_px, "speed scales down inside this distance to the goal when "
                                   "the robot's image width is unknown (px)")
@@ -208,6 +225,14 @@ class ControllerOperatorSettings:
                              f"{self.motion_window_s}")
         if not (math.isfinite(self.motion_min_px) and self.motion_min_px > 0):
             raise ValueError(f"motion_min_px must be > 0 px, got {self.motion_min_px}")
+        for name in ("probe_after_s", "probe_s", "probe_speed", "probe_clearance_widths",
+                     "offset_radius_px"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.probe_after_s > 0 and not 0 < self.probe_speed <= self.linear_speed:
+            raise ValueError(f"probe_speed must be in (0, linear_speed], got "
+                             f"{self.probe_speed}")
         if not 0 <= self.motion_override_deg <= 180:
             raise ValueError(f"motion_override_deg must be in [0, 180], got "
                              f"{self.motion_override_deg}")
@@ -224,7 +249,8 @@ class ControllerOperatorSettings:
             slowdown_radius_px=self.slowdown_radius_px, image_yaw_sign=self.image_yaw_sign,
             guard=self.guard, full_speed_rad=self.full_speed_rad,
             robot_diameter_m=self.robot_diameter_m,
-            braking_decel=self.braking_decel, latency_s=self.latency_s)
+            braking_decel=self.braking_decel, latency_s=self.latency_s,
+            rejoin_px=self.rejoin_px)
 
 
 @dataclass
@@ -254,6 +280,10 @@ class Target:
     sent_w: float = 0.0  # w (rad/s) of the last command sent: steering, coasting or stop
     heading_est: float | None = None  # filtered image heading (rad), see _filtered_heading
     heading_stamp: int | None = None  # detection stamp of heading_est
+    probe_until: int | None = None  # stamp until which a forward probe drives (see probe_s)
+    probe_stamp: int | None = None  # stamp of the last probe's start
+    heading_offset: float | None = None  # rad, motion minus estimate where it was learnt
+    offset_at: tuple[float, float] | None = None  # px, where heading_offset was learnt
 
 
 @dataclass
@@ -573,6 +603,9 @@ class Controller:
             t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
             return out + self._hold(det.stamp_ns)
         heading = self._filtered_heading(t, heading, det.stamp_ns)
+        probe = self._probe(t, state, det)
+        if probe is not None:
+            return out + probe
         cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field,
                                     through=t.through,
                                     clearance_bonus_px=self._margin_px(state, det.center[1]),
@@ -605,21 +638,63 @@ class Controller:
         the direction of motion, the same evidence the installation labelled headings with.
         The detector's estimate is kept otherwise: it follows turns without lag."""
         s = self.settings
+        estimate = self._corrected(t, det)
         window = round(s.motion_window_s * 1e9)
         if window <= 0 or t.driving_since is None or det.stamp_ns - t.driving_since < window:
-            return det.heading
+            return estimate
         start = next((c for stamp, c in t.track if stamp >= det.stamp_ns - window), None)
         if start is None:
-            return det.heading
+            return estimate
         du, dv = det.center[0] - start[0], det.center[1] - start[1]
         if math.hypot(du, dv) < s.motion_min_px:
-            return det.heading
+            return estimate
         motion = math.atan2(dv, du)
         if det.heading is not None and abs(wrap_angle(det.heading - motion)) <= math.radians(
                 s.motion_override_deg):
+            t.heading_offset = t.offset_at = None  # the estimator is right here
             return det.heading
+        if det.heading is not None:  # remembered for turning on the spot nearby
+            t.heading_offset, t.offset_at = wrap_angle(motion - det.heading), det.center
         self.heading_overrides += 1
         return motion
+
+    def _corrected(self, t: Target, det: Detection) -> float | None:
+        """The detector's heading, with the correction learnt from motion nearby (an
+        estimator wrong at one place is wrong the same way while the robot turns there)."""
+        if (det.heading is None or t.heading_offset is None or t.offset_at is None
+                or math.dist(det.center, t.offset_at) > self.settings.offset_radius_px):
+            return det.heading
+        return wrap_angle(det.heading + t.heading_offset)
+
+    def _probe(self, t: Target, state: CameraState, det: Detection) -> list | None:
+        """A forward probe's command, while one runs or when one starts (see
+        ``probe_after_s``); None to steer as usual."""
+        s = self.settings
+        stamp = det.stamp_ns
+        if t.probe_until is not None:
+            if stamp < t.probe_until:
+                return self._probe_cmd(t, stamp)
+            t.probe_until = None
+        if (s.probe_after_s <= 0 or t.progress_stamp is None or t.driving_since is not None
+                or stamp - t.progress_stamp < round(s.probe_after_s * 1e9)
+                or (t.probe_stamp is not None
+                    and stamp - t.probe_stamp < round(s.probe_after_s * 1e9))):
+            return None
+        width = _robot_width_px(state, det)
+        if width is None or t.field.clearance(*det.center) < s.probe_clearance_widths * width:
+            return None
+        self.ctx.log.info("camera %s: no progress for %.1f s at (%.0f, %.0f): probing "
+                          "forward to see the heading", t.cam, s.probe_after_s,
+                          det.center[0], det.center[1])
+        t.probe_stamp, t.probe_until = stamp, stamp + round(s.probe_s * 1e9)
+        return self._probe_cmd(t, stamp)
+
+    def _probe_cmd(self, t: Target, stamp: int) -> list:
+        v = self.settings.probe_speed
+        if v >= MOTION_MIN_SPEED_SHARE * self.settings.linear_speed and t.driving_since is None:
+            t.driving_since = stamp
+        t.last_cmd, t.last_cmd_stamp = (v, 0.0), stamp
+        return [self._cmd(v, 0.0, stamp, t.cam)]
 
     def _filtered_heading(self, t: Target, measured: float, stamp_ns: int) -> float:
         """The heading predicted from the last one and the commanded turn rate, corrected by

@@ -42,6 +42,8 @@ import dataclasses
 import math
 from typing import Literal
 
+import numpy as np
+
 from relay.config import require_finite, setting
 from relay.field import Field
 
@@ -96,12 +98,17 @@ class ControllerSettings:
     latency_s: float = setting(
         0.15, "time (s) from a robot position to the command it gets acting: a frame "
               "period plus the command latency")
+    rejoin_px: float = setting(
+        8.0, "when the robot's pixel has no field direction (just off the planning mask or "
+             "the image: a box cut by the border, detection noise at a wall), steer towards "
+             "the nearest pixel that has one within this distance, or within half the "
+             "robot's width if that is larger; px (0 = off: unreachable at once)")
 
     def __post_init__(self) -> None:
         require_finite(self, "linear_speed", "max_angular_speed", "goal_radius_px", "max_dt_s",
                        above=0)
         require_finite(self, "kp", "kd", "clearance_slowdown_px", "braking_decel", "latency_s",
-                       at_least=0)
+                       "rejoin_px", at_least=0)
         require_finite(self, "robot_diameter_m", above=0)
         if self.kp == 0 and self.kd == 0:
             raise ValueError("kp and kd cannot both be 0")
@@ -134,6 +141,36 @@ class ControlCommand:
     @property
     def reached(self) -> bool:
         return self.status == "reached"
+
+
+def rejoin_direction(field: Field, u: float, v: float, radius_px: float
+                     ) -> tuple[float, float] | None:
+    """Unit vector from (u, v) towards the nearest pixel within ``radius_px`` that has a field
+    direction (None if none has), for a robot whose detected centre lies just off the
+    drivable region or the image: it drives back onto it instead of giving up. A robot on
+    drivable floor of another component stays unreachable (the nearest pixel with a
+    direction may be across a thin wall)."""
+    if radius_px <= 0:
+        return None
+    h, w = field.shape
+    iu, iv = round(u), round(v)
+    if 0 <= iu < w and 0 <= iv < h and field.free[iv, iu]:
+        return None  # on drivable floor the goal cannot be reached from: not beside a wall
+    r = math.ceil(radius_px)
+    du, dv = np.meshgrid(np.arange(-r, r + 1, dtype=np.float64),
+                         np.arange(-r, r + 1, dtype=np.float64))
+    dist = np.hypot(du, dv).ravel()
+    keep = (dist <= radius_px) & (dist > 0)
+    offsets = np.stack([du.ravel()[keep], dv.ravel()[keep]], axis=1)
+    dist = dist[keep]
+    base = np.array([round(u), round(v)], np.float64)
+    ok = ~np.isnan(field.directions(offsets + base)[:, 0])
+    if not ok.any():
+        return None
+    k = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
+    tu, tv = offsets[k, 0] + round(u) - u, offsets[k, 1] + round(v) - v
+    n = math.hypot(tu, tv)
+    return (tu / n, tv / n) if n > 1e-9 else None
 
 
 class HeadingController:
@@ -169,7 +206,10 @@ class HeadingController:
         if dist <= s.goal_radius_px:
             return self._hold(ControlCommand(0.0, 0.0, "reached", stamp_ns, dist))
         direction = field.direction(u, v)
-        if direction is None:  # outside the image or not connected to the goal
+        if direction is None:  # outside the image or the mask, or not connected to the goal
+            radius = s.rejoin_px and max(s.rejoin_px, 0.5 * (robot_width_px or 0.0))
+            direction = rejoin_direction(field, u, v, radius)
+        if direction is None:
             return self._hold(ControlCommand(0.0, 0.0, "unreachable", stamp_ns, dist))
         desired = math.atan2(direction[1], direction[0])
         error = wrap_angle(desired - heading)

@@ -328,3 +328,23 @@ def test_geodesic_and_guard_reach_20_random_goals_without_touching_obstacles() -
         cols = np.rint(run.path[:, 0]).astype(int)
         rows = np.rint(run.path[:, 1]).astype(int)
         assert (mask[rows, cols] == 255).all(), f"trial {trial} touched an obstacle"
+
+
+def test_a_robot_just_off_the_image_drives_back_onto_it() -> None:
+    free = np.full((H, W), 255, np.uint8)
+    f = GeodesicField(free, (320.0, 240.0))
+    c = HeadingController(ControllerSettings())
+    # 1 px below the image (a box cut by the border): steer back up (-v) into the view.
+    out = c.step((320.0, H + 0.5), -math.pi / 2, 0, f)
+    assert out.status != "unreachable" and out.heading_error == pytest.approx(0.0, abs=0.05)
+    # Beyond rejoin_px and half the robot's width, or with rejoining off: unreachable.
+    assert c.step((320.0, H + 12.0), 0.0, 0, f, robot_width_px=10.0).status == "unreachable"
+    assert c.step((320.0, H + 12.0), -math.pi / 2, 0, f,
+                  robot_width_px=40.0).status != "unreachable"
+    off = HeadingController(ControllerSettings(rejoin_px=0.0))
+    assert off.step((320.0, H + 0.5), 0.0, 0, f).status == "unreachable"
+    # On free floor of another component, next to a thin wall: still unreachable.
+    m = room()
+    m[:, 318:322] = 0
+    split = GeodesicField(m, (500.0, 240.0))
+    assert HeadingController().step((316.0, 240.0), 0.0, 0, split).status == "unreachable"

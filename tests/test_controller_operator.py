@@ -550,3 +550,46 @@ def test_an_aimed_waypoint_is_driven_on_towards_the_aim_while_the_way_is_clear(m
     h.send(K.goal(ROBOT), dataclasses.replace(aimed("7", 40, 60, (150.0, 60.0), "g2"),
                                               through=False))
     assert (h.operator.target.u, h.operator.target.v) == (40, 60)
+
+
+def drive_toy_robot(h, stuck_heading: float, radius_px: float = 25.0,
+                    px_per_m: float = 100.0, seconds: float = 20.0):
+    """A unicycle in image space under the controller, 10 fps, from (40, 20) facing +u
+    towards a goal at (40, 100). Within ``radius_px`` of the start the detector's heading is
+    stuck at ``stuck_heading`` whatever the robot does (an estimator bad at that place);
+    elsewhere it is right. (final state, detail, (u, v)) when the goal ends."""
+    h.send(K.goal(ROBOT), goal("7", 40, 100))
+    u, v, heading = 40.0, 20.0, 0.0
+    for k in range(int(seconds * 10)):
+        seen = stuck_heading if math.dist((u, v), (40.0, 20.0)) < radius_px else heading
+        out = h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (u, v), heading=seen))
+        ended = [m for m in of(out, Status) if m.state in ("succeeded", "failed")]
+        if ended:
+            return ended[-1].state, ended[-1].detail, (u, v)
+        for c in of(out, CmdVel):
+            heading = math.remainder(heading - c.w * 0.1, 2 * math.pi)  # image_yaw_sign -1
+            u += px_per_m * c.v * 0.1 * math.cos(heading)
+            v += px_per_m * c.v * 0.1 * math.sin(heading)
+    return "running", "", (u, v)
+
+
+@pytest.mark.parametrize("stuck_heading", [2.5, -2.0, 0.5])
+def test_a_forward_probe_frees_a_robot_whose_heading_estimate_is_stuck(mask_dir,
+                                                                       stuck_heading):
+    # Without the probe it turns on the spot chasing an estimate that never moves.
+    state, detail, (u, v) = drive_toy_robot(make(mask_dir, probe_after_s=0.0), stuck_heading)
+    assert state == "failed" and detail.startswith("stuck") and math.dist((u, v), (40, 20)) < 25
+    # With it, the robot drives ahead a little, the motion shows where it faces, and it
+    # gets out of the bad place and on to the goal.
+    h = make(mask_dir)
+    state, detail, (u, v) = drive_toy_robot(h, stuck_heading)
+    assert state == "succeeded", detail
+    assert math.dist((u, v), (40, 100)) < 5 and h.operator.heading_overrides > 0
+
+
+def test_probe_settings_are_checked():
+    with pytest.raises(ValueError, match="probe_speed"):
+        ControllerOperatorSettings(robot=ROBOT, probe_speed=0.5)
+    with pytest.raises(ValueError, match="offset_radius_px"):
+        ControllerOperatorSettings(robot=ROBOT, offset_radius_px=-1.0)
+    ControllerOperatorSettings(robot=ROBOT, probe_after_s=0.0, probe_speed=0.0)  # off: fine
