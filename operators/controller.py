@@ -134,9 +134,8 @@ class ControllerOperatorSettings:
               "motion_override_deg off) applies to the detector's headings within this "
               "distance of where it was learnt, turning on the spot included (px)")
     heading_gain: float = setting(
-        0.25, "weight of a detection's heading against the heading predicted from the last "
-              "one and the commanded turn rate (1 = the detection's alone; the prediction "
-              "is the steadier of the two where the estimator is poor, as near a far goal)")
+        0.5, "weight of a detection's heading against the heading predicted from the last "
+             "one and the commanded turn rate (1 = the detection's alone)")
     coast_s: float = setting(
         0.3, "when the camera in control misses the robot, repeat the last command this "
              "long (s, message time) and then command a stop; every detection of that camera "

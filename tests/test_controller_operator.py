@@ -394,7 +394,7 @@ def test_heading_from_motion_overrides_a_detector_that_disagrees(mask_dir):
         assert cmd.w == pytest.approx(expected.w), k  # steered by the true direction
     assert all(c.v > 0 for c in cmds) and h.operator.heading_overrides == 4
     # Off: the confused heading is used as it is (turn on the spot).
-    h2 = make(mask_dir, motion_window_s=0.0, heading_gain=1.0)
+    h2 = make(mask_dir, motion_window_s=0.0)
     h2.send(K.goal(ROBOT), goal("7", 40, 110))
     for k in range(7):
         [(_, last)] = h2.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0 + 2 * k),
@@ -576,15 +576,12 @@ def drive_toy_robot(h, stuck_heading: float, radius_px: float = 25.0,
 @pytest.mark.parametrize("stuck_heading", [2.5, -2.0, 0.5])
 def test_a_forward_probe_frees_a_robot_whose_heading_estimate_is_stuck(mask_dir,
                                                                        stuck_heading):
-    # Without the probe it turns on the spot chasing an estimate that never moves (a
-    # heading filter leaning on the detections: with a lower heading_gain the commanded
-    # turn's prediction frees it sooner, the probe still does it without).
-    state, detail, (u, v) = drive_toy_robot(make(mask_dir, probe_after_s=0.0, heading_gain=0.5),
-                                            stuck_heading)
+    # Without the probe it turns on the spot chasing an estimate that never moves.
+    state, detail, (u, v) = drive_toy_robot(make(mask_dir, probe_after_s=0.0), stuck_heading)
     assert state == "failed" and detail.startswith("stuck") and math.dist((u, v), (40, 20)) < 25
     # With it, the robot drives ahead a little, the motion shows where it faces, and it
     # gets out of the bad place and on to the goal.
-    h = make(mask_dir, heading_gain=0.5)
+    h = make(mask_dir)
     state, detail, (u, v) = drive_toy_robot(h, stuck_heading)
     assert state == "succeeded", detail
     assert math.dist((u, v), (40, 100)) < 5 and h.operator.heading_overrides > 0
