@@ -64,7 +64,7 @@ import cv2
 import numpy as np
 
 from relay import runtime
-from relay.config import merge_repeated_flag, setting
+from relay.config import merge_repeated_flag, require_finite, setting
 from relay.control import ControllerSettings, HeadingController, wrap_angle
 from relay.drivable import (
     DrivableError,
@@ -225,11 +225,8 @@ class ControllerOperatorSettings:
                              f"{self.motion_window_s}")
         if not (math.isfinite(self.motion_min_px) and self.motion_min_px > 0):
             raise ValueError(f"motion_min_px must be > 0 px, got {self.motion_min_px}")
-        for name in ("probe_after_s", "probe_s", "probe_speed", "probe_clearance_widths",
-                     "offset_radius_px"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_finite(self, "probe_after_s", "probe_s", "probe_speed",
+                       "probe_clearance_widths", "offset_radius_px", at_least=0)
         if self.probe_after_s > 0 and not 0 < self.probe_speed <= self.linear_speed:
             raise ValueError(f"probe_speed must be in (0, linear_speed], got "
                              f"{self.probe_speed}")
@@ -280,8 +277,7 @@ class Target:
     sent_w: float = 0.0  # w (rad/s) of the last command sent: steering, coasting or stop
     heading_est: float | None = None  # filtered image heading (rad), see _filtered_heading
     heading_stamp: int | None = None  # detection stamp of heading_est
-    probe_until: int | None = None  # stamp until which a forward probe drives (see probe_s)
-    probe_stamp: int | None = None  # stamp of the last probe's start
+    probe_stamp: int | None = None  # stamp of the last forward probe's start (see probe_s)
     heading_offset: float | None = None  # rad, motion minus estimate where it was learnt
     offset_at: tuple[float, float] | None = None  # px, where heading_offset was learnt
 
@@ -671,14 +667,12 @@ class Controller:
         ``probe_after_s``); None to steer as usual."""
         s = self.settings
         stamp = det.stamp_ns
-        if t.probe_until is not None:
-            if stamp < t.probe_until:
-                return self._probe_cmd(t, stamp)
-            t.probe_until = None
-        if (s.probe_after_s <= 0 or t.progress_stamp is None or t.driving_since is not None
-                or stamp - t.progress_stamp < round(s.probe_after_s * 1e9)
-                or (t.probe_stamp is not None
-                    and stamp - t.probe_stamp < round(s.probe_after_s * 1e9))):
+        since_probe = math.inf if t.probe_stamp is None else stamp - t.probe_stamp
+        if since_probe < round(s.probe_s * 1e9):
+            return self._probe_cmd(t, stamp)  # one is running
+        wait = round(s.probe_after_s * 1e9)
+        if (wait <= 0 or t.progress_stamp is None or t.driving_since is not None
+                or stamp - t.progress_stamp < wait or since_probe < wait):
             return None
         width = _robot_width_px(state, det)
         if width is None or t.field.clearance(*det.center) < s.probe_clearance_widths * width:
@@ -686,7 +680,7 @@ class Controller:
         self.ctx.log.info("camera %s: no progress for %.1f s at (%.0f, %.0f): probing "
                           "forward to see the heading", t.cam, s.probe_after_s,
                           det.center[0], det.center[1])
-        t.probe_stamp, t.probe_until = stamp, stamp + round(s.probe_s * 1e9)
+        t.probe_stamp = stamp
         return self._probe_cmd(t, stamp)
 
     def _probe_cmd(self, t: Target, stamp: int) -> list:

@@ -150,27 +150,20 @@ def rejoin_direction(field: Field, u: float, v: float, radius_px: float
     drivable region or the image: it drives back onto it instead of giving up. A robot on
     drivable floor of another component stays unreachable (the nearest pixel with a
     direction may be across a thin wall)."""
-    if radius_px <= 0:
-        return None
-    h, w = field.shape
-    iu, iv = round(u), round(v)
-    if 0 <= iu < w and 0 <= iv < h and field.free[iv, iu]:
-        return None  # on drivable floor the goal cannot be reached from: not beside a wall
+    if radius_px <= 0 or field.clearance(u, v) > 0:
+        return None  # off, or on drivable floor the goal cannot be reached from
     r = math.ceil(radius_px)
-    du, dv = np.meshgrid(np.arange(-r, r + 1, dtype=np.float64),
-                         np.arange(-r, r + 1, dtype=np.float64))
-    dist = np.hypot(du, dv).ravel()
+    du, dv = (a.ravel() for a in np.meshgrid(np.arange(-r, r + 1.0), np.arange(-r, r + 1.0)))
+    dist = np.hypot(du, dv)
     keep = (dist <= radius_px) & (dist > 0)
-    offsets = np.stack([du.ravel()[keep], dv.ravel()[keep]], axis=1)
-    dist = dist[keep]
-    base = np.array([round(u), round(v)], np.float64)
-    ok = ~np.isnan(field.directions(offsets + base)[:, 0])
+    points = np.stack([du[keep] + round(u), dv[keep] + round(v)], axis=1)
+    ok = ~np.isnan(field.directions(points)[:, 0])
     if not ok.any():
         return None
-    k = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
-    tu, tv = offsets[k, 0] + round(u) - u, offsets[k, 1] + round(v) - v
-    n = math.hypot(tu, tv)
-    return (tu / n, tv / n) if n > 1e-9 else None
+    pu, pv = points[np.flatnonzero(ok)[np.argmin(dist[keep][ok])]]
+    tu, tv = pu - u, pv - v
+    n = math.hypot(tu, tv)  # >= 0.5: the pixels are whole steps from the robot's own
+    return tu / n, tv / n
 
 
 class HeadingController:
@@ -207,7 +200,7 @@ class HeadingController:
             return self._hold(ControlCommand(0.0, 0.0, "reached", stamp_ns, dist))
         direction = field.direction(u, v)
         if direction is None:  # outside the image or the mask, or not connected to the goal
-            radius = s.rejoin_px and max(s.rejoin_px, 0.5 * (robot_width_px or 0.0))
+            radius = max(s.rejoin_px, 0.5 * (robot_width_px or 0.0)) if s.rejoin_px else 0.0
             direction = rejoin_direction(field, u, v, radius)
         if direction is None:
             return self._hold(ControlCommand(0.0, 0.0, "unreachable", stamp_ns, dist))

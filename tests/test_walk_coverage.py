@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -75,8 +76,6 @@ def floor_region() -> np.ndarray:
     mask = np.zeros((340, 400), np.uint8)
     corners = [project(x, y) for x, y in ((FLOOR_X[0], FLOOR_Y[0]), (FLOOR_X[1], FLOOR_Y[0]),
                                           (FLOOR_X[1], FLOOR_Y[1]), (FLOOR_X[0], FLOOR_Y[1]))]
-    import cv2
-
     cv2.fillPoly(mask, [np.round(corners).astype(np.int32)], 1)
     return mask
 

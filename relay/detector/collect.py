@@ -494,7 +494,7 @@ class _Walker:
         if seen and center is not None and self.box is not None:
             row, col = self._cell(center[0], center[1])
             self.visits[int(row), int(col)] += 1
-            if box is not None:
+            if box is not None and self.s.coverage_by_floor:
                 self.scale.add(center, box)
         if self.turn_left > 0:
             self.turn_left -= 1

@@ -972,17 +972,15 @@ def calibrate_min_score(model: DetectorModel, root: Path, max_positives: int = 1
     neg = [det.detect(f, with_heading=False) for ch in load_kind(root, "negatives")
            for f in unpack_jpegs(ch)]
     neg_max = max((o.score for o in neg if o.seen), default=0.0)
-    # The candidates (spin frames, walk frames where the robot was followed) as (chunk,
-    # frame index); only the picked ones are decoded.
-    chunks_ = load_kind(root, "spins") + load_kind(root, "walk")
-    where = [(c, i) for c, ch in enumerate(chunks_)
-             for i in (np.flatnonzero(ch["seen"]) if "seen" in ch
-                       else range(len(ch["jpeg_off"]) - 1))]
+    # The candidates as (chunk, frame index): every spin frame, the walk frames where the
+    # robot was followed. Only the picked ones are decoded.
+    where = [(ch, i) for ch in load_kind(root, "spins") for i in range(len(ch["stamp_ns"]))]
+    where += [(ch, i) for ch in load_kind(root, "walk") for i in np.flatnonzero(ch["seen"])]
     rng = np.random.default_rng([seed, 83])
     pick = rng.choice(len(where), min(len(where), max_positives), replace=False) \
         if where else []
-    pos = [det.detect(unpack_jpegs(chunks_[c], [i])[0], with_heading=False)
-           for c, i in (where[k] for k in pick)]
+    pos = [det.detect(unpack_jpegs(ch, [i])[0], with_heading=False)
+           for ch, i in (where[k] for k in pick)]
     pos_scores = np.array([o.score for o in pos if o.seen])
     pos_low = float(np.percentile(pos_scores, 2)) if len(pos_scores) else 0.0
     threshold = min(NEG_MARGIN * neg_max, POS_SHARE * pos_low) if neg_max > 0 else 0.0
