@@ -65,7 +65,13 @@ import numpy as np
 
 from relay import runtime
 from relay.config import merge_repeated_flag, require_finite, setting
-from relay.control import ControllerSettings, HeadingController, wrap_angle
+from relay.control import (
+    ControllerSettings,
+    HeadingController,
+    along_track_scale,
+    foreshortening,
+    wrap_angle,
+)
 from relay.drivable import (
     DrivableError,
     RobotWidth,
@@ -82,6 +88,9 @@ _CTRL = ControllerSettings()
 FIELD_KINDS = ("geodesic", "potential")
 MASK_SOURCES = ("auto", "dir", "query")
 MOTION_MIN_SPEED_SHARE = 0.3  # commands this share of the cruise speed count as driving
+CRUISE_SHARE = 0.98  # commands this share of the cruise speed count as cruising
+FORESHORTENING_SAMPLES = 300  # cruise measures of a camera's foreshortening kept (median)
+MIN_FORESHORTENING_SAMPLES = 5  # ... needed before the braking curve uses them
 
 
 @dataclass(frozen=True)
@@ -136,6 +145,10 @@ class ControllerOperatorSettings:
     heading_gain: float = setting(
         0.5, "weight of a detection's heading against the heading predicted from the last "
              "one and the commanded turn rate (1 = the detection's alone)")
+    learn_foreshortening: bool = setting(
+        True, "measure the camera's foreshortening while the robot cruises and brake for the "
+              "goal on the floor's scale down the image, not the robot width's across it "
+              "(relay.control.scale_along)")
     coast_s: float = setting(
         0.3, "when the camera in control misses the robot, repeat the last command this "
              "long (s, message time) and then command a stop; every detection of that camera "
@@ -280,6 +293,7 @@ class Target:
     probe_stamp: int | None = None  # stamp of the last forward probe's start (see probe_s)
     heading_offset: float | None = None  # rad, motion minus estimate where it was learnt
     offset_at: tuple[float, float] | None = None  # px, where heading_offset was learnt
+    cruise_since: int | None = None  # stamp since which every command was at cruise speed
 
 
 @dataclass
@@ -294,6 +308,10 @@ class CameraState:
     #: the mask eroded by the planning margin: it does not depend on the goal, so it is made
     #: once per mask and reused by every field and aim (None: not made yet)
     eroded: np.ndarray | None = None
+    #: the camera's foreshortening measured on cruises (1/px, relay.control.scale_along),
+    #: kept across targets: a property of the view, learnt while driving
+    foreshortening: collections.deque = field(
+        default_factory=lambda: collections.deque(maxlen=FORESHORTENING_SAMPLES))
 
 
 class Controller:
@@ -602,10 +620,13 @@ class Controller:
         probe = self._probe(t, state, det)
         if probe is not None:
             return out + probe
+        width_px = _robot_width_px(state, det)
         cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field,
                                     through=t.through,
                                     clearance_bonus_px=self._margin_px(state, det.center[1]),
-                                    robot_width_px=_robot_width_px(state, det))
+                                    robot_width_px=width_px,
+                                    foreshortening=self._foreshortening(t, state, det,
+                                                                        width_px))
         if cmd.status == "stale":
             return out
         if cmd.status == "reached":
@@ -625,6 +646,10 @@ class Controller:
             t.driving_since = None
         elif t.driving_since is None:
             t.driving_since = det.stamp_ns
+        if cmd.v < CRUISE_SHARE * self.settings.linear_speed:
+            t.cruise_since = None
+        elif t.cruise_since is None:
+            t.cruise_since = det.stamp_ns
         out.append(self._cmd(cmd.v, cmd.w, det.stamp_ns, t.cam))
         return out
 
@@ -653,6 +678,30 @@ class Controller:
             t.heading_offset, t.offset_at = wrap_angle(motion - det.heading), det.center
         self.heading_overrides += 1
         return motion
+
+    def _foreshortening(self, t: Target, state: CameraState, det: Detection,
+                        width_px: float | None) -> float | None:
+        """The camera's foreshortening (median of its cruise measures; None until there are
+        enough), first measured again when the robot has cruised for a motion window after
+        the time the base needs to reach the cruise speed (the latency and an acceleration
+        at ``braking_decel``)."""
+        s = self.settings
+        if not s.learn_foreshortening:
+            return None
+        window = round(s.motion_window_s * 1e9)
+        if window > 0 and t.cruise_since is not None and width_px:
+            settle = s.latency_s + (s.linear_speed / s.braking_decel
+                                    if s.braking_decel > 0 else 0.0)
+            if det.stamp_ns - t.cruise_since >= window + round(settle * 1e9):
+                along = along_track_scale(t.track, det.stamp_ns - window, s.linear_speed,
+                                          s.motion_min_px)
+                if along is not None:
+                    k = foreshortening(along[0], along[1], width_px / s.robot_diameter_m)
+                    if k is not None:
+                        state.foreshortening.append(k)
+        if len(state.foreshortening) < MIN_FORESHORTENING_SAMPLES:
+            return None
+        return float(np.median(state.foreshortening))
 
     def _corrected(self, t: Target, det: Detection) -> float | None:
         """The detector's heading, with the correction learnt from motion nearby (an
@@ -734,8 +783,8 @@ class Controller:
         fresh = (t.last_cmd_stamp is not None
                  and stamp_ns - t.last_cmd_stamp <= round(self.settings.coast_s * 1e9))
         v, w = t.last_cmd if fresh else (0.0, 0.0)
-        if not fresh:
-            t.driving_since = None  # stopped: motion no longer tells the heading
+        if not fresh:  # stopped: motion no longer tells the heading or the scale
+            t.driving_since = t.cruise_since = None
         return [self._cmd(v, w, stamp_ns, t.cam)]
 
     def _check_stamp_timeout(self, stamp_ns: int, detail: str) -> list:

@@ -31,7 +31,19 @@ radius, decelerating at ``braking_decel`` after ``latency_s`` (a frame period an
 command latency); and near obstacles the speed is capped so that the sideways swing of
 correcting the heading error at ``max_angular_speed`` (plus the drift over the latency)
 stays within the clearance. Driving along a wall with a small heading error is then not
-slowed at all. Without a scale (or with ``braking_decel=0``) the speed scales down
+slowed at all.
+
+The width gives the scale *across* the view. Along it, towards or away from the camera, the
+floor is foreshortened (often to a third), and a braking curve on the width's scale stops
+the robot far too early there. For a camera over a flat floor (no roll) the scale down
+the image is ``k * s**2`` where ``s`` is the scale across at that row: a pinhole at height
+``H`` with focal length ``f`` has ``|dv/dD| = s**2 * H / f`` for a floor distance ``D``
+along the view. So one number per camera, the *foreshortening* ``k`` (1/px), gives the
+scale in any image direction (:func:`scale_along`), and the braking curve uses it in the
+direction the robot heads. The in-camera controller learns ``k`` while the robot cruises
+at a known speed (:func:`along_track_scale`: image speed over speed, then
+:func:`foreshortening`). Without it the width's scale is used, as before. Without a
+scale (or with ``braking_decel=0``) the speed scales down
 linearly inside ``slowdown_radius_px`` of the goal and below ``clearance_slowdown_px`` of
 clearance.
 """
@@ -40,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
@@ -47,9 +60,20 @@ import numpy as np
 from relay.config import require_finite, setting
 from relay.field import Field
 
-__all__ = ["ControlCommand", "ControllerSettings", "HeadingController", "wrap_angle"]
+__all__ = ["ControlCommand", "ControllerSettings", "HeadingController", "along_track_scale",
+           "foreshortening", "scale_along", "wrap_angle"]
 
 Status = Literal["driving", "turning", "reached", "unreachable", "stale"]
+
+#: a cruise measures the foreshortening only when it heads at least this much down or up
+#: the image (|sin| of its image direction): across the view the scale is the width's
+MIN_ALONG_SIN = 0.5
+#: the scale down the image is at most this many times the scale across (a pinhole over a
+#: flat floor: at most 1, the sine of the view's elevation; some slack for width errors),
+#: and at least MIN_ALONG_RATIO times (a view more grazing than that would not see the
+#: robot's floor; the bound keeps a bad measure from braking far too late)
+MAX_ALONG_RATIO = 1.2
+MIN_ALONG_RATIO = 0.15
 
 
 def wrap_angle(a: float) -> float:
@@ -143,6 +167,59 @@ class ControlCommand:
         return self.status == "reached"
 
 
+def along_track_scale(track: Sequence[tuple[int, tuple[float, float]]], since_ns: int,
+                      speed_m_s: float, min_px: float = 3.0) -> tuple[float, float] | None:
+    """The image scale along the robot's way (px per metre) and that way's image direction
+    (rad), from detected centres ``track`` ((stamp_ns, (u, v)), oldest first) since
+    ``since_ns``, while the robot drove straight on at ``speed_m_s``: the least-squares
+    image velocity over the speed. None with fewer than three centres, no time between
+    them, or less than ``min_px`` of movement (noise would dominate)."""
+    pts = [(stamp, c) for stamp, c in track if stamp >= since_ns]
+    if len(pts) < 3 or speed_m_s <= 0:
+        return None
+    t = np.array([stamp for stamp, _c in pts], np.float64) * 1e-9
+    uv = np.array([c for _stamp, c in pts], np.float64)
+    t -= t.mean()
+    var = float(t @ t)
+    if var <= 0:
+        return None
+    vel = t @ (uv - uv.mean(0)) / var  # px/s, (2,)
+    speed_px = float(np.hypot(*vel))
+    if speed_px * (t[-1] - t[0]) < min_px:
+        return None
+    return speed_px / speed_m_s, math.atan2(vel[1], vel[0])
+
+
+def scale_along(across_px_per_m: float, k: float | None, direction: float) -> float:
+    """The image scale (px per metre) for floor motion that shows in the image in
+    ``direction`` (rad), at a place where the scale across the view is
+    ``across_px_per_m`` and the camera's foreshortening is ``k`` (1/px; None: unknown, the
+    scale across is returned). The scale down the image is ``k * s**2``, bounded to
+    ``MIN_ALONG_RATIO..MAX_ALONG_RATIO`` of ``s``; an image step ``(cos, sin)`` is
+    ``cos/s`` across and ``sin/(k s**2)`` along on the floor."""
+    s = across_px_per_m
+    if k is None or not s > 0:
+        return s
+    down = min(MAX_ALONG_RATIO * s, max(MIN_ALONG_RATIO * s, k * s * s))
+    c, n = math.cos(direction), math.sin(direction)
+    return 1.0 / math.sqrt((c / s) ** 2 + (n / down) ** 2)
+
+
+def foreshortening(measured_px_per_m: float, direction: float,
+                   across_px_per_m: float) -> float | None:
+    """The camera's foreshortening ``k`` (1/px, see :func:`scale_along`) from one scale
+    measured along ``direction`` (rad) where the scale across is ``across_px_per_m``; None
+    where the measure cannot tell it (motion mostly across the image, or a measure larger
+    than the width's scale allows)."""
+    s, n = across_px_per_m, math.sin(direction)
+    if not (s > 0 and measured_px_per_m > 0) or abs(n) < MIN_ALONG_SIN:
+        return None
+    rest = 1.0 / measured_px_per_m ** 2 - (math.cos(direction) / s) ** 2
+    if rest <= 0:
+        return None
+    return abs(n) / math.sqrt(rest) / (s * s)
+
+
 def rejoin_direction(field: Field, u: float, v: float, radius_px: float
                      ) -> tuple[float, float] | None:
     """Unit vector from (u, v) towards the nearest pixel within ``radius_px`` that has a field
@@ -181,7 +258,8 @@ class HeadingController:
 
     def step(self, center: tuple[float, float], heading: float, stamp_ns: int,
              field: Field, *, through: bool = False, clearance_bonus_px: float = 0.0,
-             robot_width_px: float | None = None) -> ControlCommand:
+             robot_width_px: float | None = None,
+             foreshortening: float | None = None) -> ControlCommand:
         """Command for one detection at ``center`` (px) with image ``heading`` (rad).
 
         ``through``: the goal is a waypoint the robot passes (a handover point), so there is
@@ -190,7 +268,9 @@ class HeadingController:
         field's clearance for the slow-down near obstacles: a field planned on a mask shrunk
         by a margin would otherwise count the margin twice. ``robot_width_px``: the robot's
         width in the image where it is (its box, or the install's measure at that row); it
-        gives the scale of the braking curve and of the clearance cap (module docstring)."""
+        gives the scale of the braking curve and of the clearance cap (module docstring).
+        ``foreshortening``: the camera's ``k`` (:func:`scale_along`), which turns that scale
+        into the braking curve's, in the direction the robot is to head."""
         s = self.settings
         if self._last_stamp is not None and stamp_ns < self._last_stamp and self._last:
             return dataclasses.replace(self._last, status="stale")
@@ -217,9 +297,10 @@ class HeadingController:
 
         scale = (robot_width_px / s.robot_diameter_m
                  if robot_width_px is not None and robot_width_px > 0 else None)
+        goal_scale = None if scale is None else scale_along(scale, foreshortening, desired)
         v_cmd = s.linear_speed * (self._speed_factor(
             error, math.inf if through else dist,
-            field.clearance(u, v) + clearance_bonus_px, scale) if s.guard else 1.0)
+            field.clearance(u, v) + clearance_bonus_px, scale, goal_scale) if s.guard else 1.0)
         status: Status = "driving" if v_cmd > 0 else "turning"
         self._last_stamp, self._last_error = stamp_ns, error
         self._last = ControlCommand(v_cmd, w, status, stamp_ns, dist, error, desired)
@@ -230,18 +311,20 @@ class HeadingController:
         return cmd
 
     def _speed_factor(self, error: float, dist: float, clearance: float,
-                      scale: float | None = None) -> float:
+                      scale: float | None = None, goal_scale: float | None = None) -> float:
         """Fraction of the cruise speed (0..1) from heading error, goal distance (px) and
-        clearance (px); ``scale`` (px per metre at the robot) selects the braking curve and
-        the swing cap over the linear slow-downs."""
+        clearance (px); ``scale`` (px per metre at the robot, across the view) selects the
+        braking curve and the swing cap over the linear slow-downs; ``goal_scale`` (default
+        ``scale``) is the braking curve's, along the way to the goal."""
+        goal_scale = scale if goal_scale is None else goal_scale
         s = self.settings
         c_thr = math.cos(s.turn_in_place_rad)
         # cos-shaped: 1 up to full_speed_rad, 0 at and beyond the turn-in-place threshold.
         heading = min(1.0, max(0.0, (math.cos(error) - c_thr)
                                / (math.cos(s.full_speed_rad) - c_thr))) \
             if s.turn_in_place_rad < math.pi else 0.5 * (1.0 + math.cos(error))
-        if scale is not None and s.braking_decel > 0:
-            goal = self._braking_speed(max(0.0, dist - s.goal_radius_px) / scale) \
+        if goal_scale is not None and s.braking_decel > 0:
+            goal = self._braking_speed(max(0.0, dist - s.goal_radius_px) / goal_scale) \
                 / s.linear_speed
         else:
             goal = dist / s.slowdown_radius_px

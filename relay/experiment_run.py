@@ -468,9 +468,12 @@ class BusRunner:
             driving = [wall for st, wall in zip(w.statuses[statuses0:],
                                                 w.status_wall[statuses0:], strict=True)
                        if st.state == "driving" and st.goal_id.startswith(goal_id + "#")]
-        end_ns = final.stamp_ns
+        # The traversal ended with the stop at the target (ended_ns), not when the planner
+        # judged its success settle_s later.
+        end_ns = final.ended_ns or final.stamp_ns
         # The last stop acts after the command latency: score where the robot came to rest.
-        w.wait(lambda: w.truth is not None and w.truth.stamp_ns >= end_ns + SETTLE_S * 1e9,
+        w.wait(lambda: w.truth is not None
+               and w.truth.stamp_ns >= final.stamp_ns + SETTLE_S * 1e9,
                60.0)
         with w.cond:
             truth = w.truth

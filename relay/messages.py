@@ -30,7 +30,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 
 WIRE_MAJOR = 1
-WIRE_MINOR = 1  # 1: HandoverEdge.homography, Goal.aim
+WIRE_MINOR = 2  # 1: HandoverEdge.homography, Goal.aim; 2: Status.ended_ns
 #: Largest payload :func:`decode` accepts by default (a 640x480 JPEG is ~60 KB).
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 
@@ -341,6 +341,10 @@ class Status:
     steps: int = 0  # steps in the plan
     detail: str = ""
     handovers: int = 0  # handovers done so far in this traversal (planner)
+    #: a traversal's end (succeeded/failed): the stamp its driving ended, where that is
+    #: earlier than this status (the stop at the target, before the success was judged
+    #: ``settle_s`` later); 0 = at ``stamp_ns``
+    ended_ns: int = 0
     TAG: ClassVar[str]
 
     def __post_init__(self) -> None:

@@ -28,7 +28,11 @@ the next camera ``n`` when the robot's detected centre in ``c`` is within
 ``handover_radius_px`` of the handover point and ``n`` sees the robot (scoring at least
 ``weak_sighting_ratio`` of ``c``'s score), or already within
 ``early_handover_px`` when ``n`` sees the robot at least as close to its next target as the
-handover point is (cutting the corner the point would make). Where the edge has a
+handover point is (cutting the corner the point would make) or, onto the last step, sees
+the whole robot while it is in the overlap the edge was learned from (``overlap_px`` of one
+of its co-detections in ``c``): the last camera drives straight to the target from there
+instead of the robot passing a target near the point at cruise speed and turning back.
+Where the edge has a
 homography (``aim_through_overlap``), the step's Goal also carries ``aim``, the next target
 as seen in ``c``'s image: ``c``'s controller drives on past the point towards it, and
 control passes as soon as ``n`` sees the whole robot (box clear of its image border) at
@@ -58,7 +62,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -832,9 +836,13 @@ class Relay:
         near = to_point <= self.settings.handover_radius_px
         # Stopped at the end of an aimed drive (see _aim) counts as at the point.
         at_point = near or (t.aimed and t.handover_wait_since is not None)
-        early = (to_point <= self.settings.early_handover_px
-                 or (t.aimed and self._in_overlap(edge, here.center)
-                     and self._wholly_seen(edge.dst))) and self._ahead_in_next(t, edge)
+        overlap = self._in_overlap(edge, here.center) and self._wholly_seen(edge.dst)
+        early = (to_point <= self.settings.early_handover_px or (t.aimed and overlap)) and (
+            self._ahead_in_next(t, edge)
+            # Onto the last step from inside the overlap: the last camera drives straight to
+            # the target from there, rather than the robot passing the target at cruise
+            # speed on the way to the point and turning back.
+            or (overlap and t.step + 1 == len(t.route.edges)))
         if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
@@ -950,6 +958,8 @@ class Relay:
         assert t is not None
         text = f"{reason}: {detail}" if reason else detail
         status = self._status(state, text)  # before stopping: names the camera in control
+        if end_ns is not None and end_ns < status.stamp_ns:
+            status = replace(status, ended_ns=end_ns)
         out: list[Message] = self._stop(t) if stop and t.commanding else []
         out.append(status)
         if error_px is None and t.route is not None:

@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 
 from relay.config import ConfigError, load
-from relay.control import ControllerSettings, HeadingController, wrap_angle
+from relay.control import (
+    MAX_ALONG_RATIO,
+    MIN_ALONG_RATIO,
+    ControllerSettings,
+    HeadingController,
+    along_track_scale,
+    foreshortening,
+    scale_along,
+    wrap_angle,
+)
 from relay.field import Field, GeodesicField, PotentialField
 
 H, W = 480, 640
@@ -211,6 +220,76 @@ def test_braking_stops_an_accelerating_base_at_the_goal_sooner_than_the_linear_s
     linear_error, linear_s = drive(None)
     assert braked_error <= 5.0 and linear_error <= 5.0
     assert braked_s < linear_s - 2.0
+
+
+def test_scale_along_the_view_from_the_foreshortening() -> None:
+    """100 px per metre across, k = 0.003 /px: 30 px per metre down the image; a diagonal
+    image step is sqrt(cos^2/100^2 + sin^2/30^2) m per px."""
+    assert scale_along(100.0, None, 1.0) == 100.0  # unknown: the width's scale
+    assert scale_along(100.0, 0.003, 0.0) == pytest.approx(100.0)
+    assert scale_along(100.0, 0.003, math.pi / 2) == pytest.approx(30.0)
+    assert scale_along(100.0, 0.003, -math.pi / 2) == pytest.approx(30.0)
+    diag = math.pi / 4
+    assert scale_along(100.0, 0.003, diag) == pytest.approx(
+        1 / math.hypot(math.cos(diag) / 100, math.sin(diag) / 30))
+    # Bounded: never more than MAX_ALONG_RATIO, never less than MIN_ALONG_RATIO of across.
+    assert scale_along(100.0, 1.0, math.pi / 2) == pytest.approx(MAX_ALONG_RATIO * 100)
+    assert scale_along(100.0, 1e-9, math.pi / 2) == pytest.approx(MIN_ALONG_RATIO * 100)
+
+
+@pytest.mark.parametrize("direction", [math.pi / 2, -1.2, 2.3, math.pi / 6 + 0.01])
+def test_foreshortening_inverts_scale_along(direction: float) -> None:
+    measured = scale_along(80.0, 0.004, direction)
+    assert foreshortening(measured, direction, 80.0) == pytest.approx(0.004)
+
+
+def test_foreshortening_refuses_what_a_measure_cannot_tell() -> None:
+    assert foreshortening(50.0, 0.2, 100.0) is None  # mostly across: sin 0.2 < 0.5
+    # Along pi/3 the cosine alone makes 1 px of image 0.5/100 m: no scale above 200.
+    assert foreshortening(190.0, math.pi / 3, 100.0) is not None
+    assert foreshortening(250.0, math.pi / 3, 100.0) is None
+    assert foreshortening(0.0, math.pi / 2, 100.0) is None
+    assert foreshortening(30.0, math.pi / 2, 0.0) is None
+
+
+def test_along_track_scale_is_the_image_speed_over_the_speed() -> None:
+    # 0.3 m/s showing as 9 px/s down the image (30 px per metre), 15 fps, 1 px noise.
+    rng = np.random.default_rng(0)
+    track = [(round(k / 15 * 1e9), (200 + rng.normal(0, 0.5), 100 + 9 * k / 15
+                                     + rng.normal(0, 0.5))) for k in range(16)]
+    scale, direction = along_track_scale(track, 0, 0.3)
+    assert scale == pytest.approx(30.0, rel=0.1)
+    assert direction == pytest.approx(math.pi / 2, abs=0.15)
+    late = along_track_scale(track, round(0.5 * 1e9), 0.3)  # only the last half second
+    assert late is not None and late[0] == pytest.approx(30.0, rel=0.2)
+    assert along_track_scale(track[:2], 0, 0.3) is None  # too few centres
+    still = [(stamp, (200.0, 100.0)) for stamp, _c in track]
+    assert along_track_scale(still, 0, 0.3) is None  # no movement: noise would dominate
+    assert along_track_scale(track, 0, 0.0) is None
+
+
+def test_braking_down_the_image_uses_the_foreshortened_scale() -> None:
+    """10 px above the goal, heading straight down at it, 100 px per metre across: on the
+    width's scale 0.075 m to go past the goal radius; with k = 0.003 (30 px per metre down)
+    0.25 m, so the base still goes at cruise speed. Across the image k changes nothing."""
+    f = PotentialField(room(), (320.0, 250.0))
+    s = ControllerSettings(linear_speed=0.3, braking_decel=0.5, latency_s=0.15,
+                           goal_radius_px=2.5)
+    c = HeadingController(s)
+    width_only = c.step((320.0, 240.0), math.pi / 2, 0, f, robot_width_px=35.0)
+    c.reset()
+    learned = c.step((320.0, 240.0), math.pi / 2, 0, f, robot_width_px=35.0,
+                     foreshortening=0.003)
+    expected = 0.5 * (math.sqrt(0.15**2 + 2 * 0.075 / 0.5) - 0.15)
+    assert width_only.v == pytest.approx(expected, rel=1e-3)
+    assert learned.v == pytest.approx(0.3)
+    across = PotentialField(room(), (330.0, 240.0))
+    c.reset()
+    a = c.step((320.0, 240.0), 0.0, 0, across, robot_width_px=35.0)
+    c.reset()
+    assert a.v == pytest.approx(expected, rel=1e-3)
+    assert c.step((320.0, 240.0), 0.0, 0, across, robot_width_px=35.0,
+                  foreshortening=0.003).v == pytest.approx(a.v)
 
 
 def test_clearance_caps_the_sideways_swing_not_driving_along_a_wall() -> None:

@@ -593,3 +593,55 @@ def test_probe_settings_are_checked():
     with pytest.raises(ValueError, match="offset_radius_px"):
         ControllerOperatorSettings(robot=ROBOT, offset_radius_px=-1.0)
     ControllerOperatorSettings(robot=ROBOT, probe_after_s=0.0, probe_speed=0.0)  # off: fine
+
+
+def drive_foreshortened_toy(h, cam="7", across=100.0, down=30.0, seconds=30.0):
+    """A unicycle on a floor seen 100 px per metre across and 30 px per metre down the
+    image (a camera looking along the floor), 15 fps, commands acting at once, speed
+    changes limited to 0.6 m/s^2. Drives from (40, 8) to a goal 100 px down the image;
+    (state, seconds to the end, (u, v), the fastest it was past the goal in px)."""
+    h.send(K.goal(ROBOT), goal(cam, 40, 108))
+    x, y, th, speed = 0.4, -0.08, -math.pi / 2, 0.0  # image (40, 8), heading down the image
+    dt = 1 / 15
+    overshoot = 0.0
+    for k in range(int(seconds * 15)):
+        u, v = across * x, -down * y  # v = -down * y: the image is mirrored (yaw sign -1)
+        heading = math.atan2(-down * math.sin(th), across * math.cos(th))
+        d = Detection(cam=cam, seq=k, stamp_ns=int((1.0 + k * dt) * S), seen=True,
+                      bbox=(u - 17.5, v - 10, u + 17.5, v + 10), center=(u, v),
+                      heading=heading, score=0.9, width=W, height=H)
+        out = h.send(K.detection(cam), d)
+        ended = [m for m in of(out, Status) if m.state in ("succeeded", "failed")]
+        if ended:
+            return ended[-1].state, k * dt, (u, v), overshoot
+        for c in of(out, CmdVel):
+            speed += max(-0.6 * dt, min(0.6 * dt, c.v - speed))
+            th += c.w * dt
+        x += speed * dt * math.cos(th)
+        y += speed * dt * math.sin(th)
+        overshoot = max(overshoot, -down * y - 108)
+    return "running", seconds, (across * x, -down * y), overshoot
+
+
+def test_the_controller_learns_the_foreshortening_and_brakes_later_down_the_view(tmp_path):
+    """Across the image the robot's 35 px width says 100 px per metre; down it, the floor is
+    30 px per metre. Braking on the width's scale creeps the last metre; the controller
+    measures the scale while it cruises (image speed over speed), learns the camera's
+    foreshortening from it and brakes where the floor says, reaching the goal sooner and
+    without overshooting it."""
+    for cam in ("7", "8"):
+        save_mask(tmp_path / f"{cam}.png", np.full((H, W), 255, np.uint8),
+                  {"cam": cam, "prompt": [80, 20], "backend": "test"})
+    runs = {}
+    for learn in (False, True):
+        h = make(tmp_path, linear_speed=0.3, learn_foreshortening=learn)
+        runs[learn] = drive_foreshortened_toy(h)
+        learnt = h.operator.cams["7"].foreshortening
+        if learn:  # k = down / across^2 = 30 / 100^2
+            assert np.median(learnt) == pytest.approx(0.003, rel=0.1)
+        else:
+            assert not learnt
+    for learn, (end, _seconds, (u, v), overshoot) in runs.items():
+        assert end == "succeeded", learn
+        assert math.dist((u, v), (40, 108)) <= 3.0 and overshoot <= 1.0
+    assert runs[True][1] < runs[False][1] - 1.0

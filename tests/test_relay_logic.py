@@ -326,6 +326,8 @@ def test_success_within_5_px_after_settling(tmp_path):
     assert (final.state, final.goal_id, final.cam, final.handovers) == \
         ("succeeded", "g1", "4", 2)
     assert final.detail.startswith("stopped 4.2 px from the target")
+    # Stamped when judged; its driving ended with the stop, settle_s before.
+    assert (final.stamp_ns, final.ended_ns) == (round(9.6 * S), 9 * S)
     assert of(out, Goal) == []  # the controller has stopped already
     outcome = h.operator.relay.outcomes[-1]
     assert outcome.end_ns == 9 * S and outcome.move_ns == 1 * S
@@ -571,3 +573,26 @@ def test_without_co_detections_the_aim_is_the_next_target_itself():
     see(h, 1.0, c7=(50.0, 50.0))
     out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
     assert of(out, Goal)[0].aim == pytest.approx((160.0, 60.0))
+
+
+def test_onto_the_last_step_the_overlap_hands_over_even_when_not_ahead():
+    """Target (5, 5) in camera 5, 7 px from the edge's point (0, 0) there: "at least as
+    close to the target as the point is" would only hold within 7 px of the target, where
+    the robot arrives at cruise speed on its way to the point. Onto the last step a whole
+    sighting by camera 5 while the robot is in the overlap hands over (aiming off)."""
+    h = make(early_handover_px=40)
+    h.send(K.graph_update(), GraphUpdate(aimed_graph()))
+    see(h, 1.0, c7=(50.0, 50.0))
+    h.send(K.traverse(R), Goal(R, "5", 5.0, 5.0, goal_id="g1", stamp_ns=int(S)))
+    ack(h, 1.0)
+    [goal] = of(h.outputs, Goal)
+    assert (goal.cam, goal.through) == ("7", True)
+    # In the overlap, but camera 5 sees the robot cut by its border: no.
+    assert of(sight(h, 2.0, (70.0, 50.0), whole("5", 2.0, (4.0, 30.0))), Goal) == []
+    # Outside the overlap (25 px from the nearest co-detection), within 40 px: no.
+    assert of(sight(h, 2.5, (80.0, 75.0), whole("5", 2.5, (20.0, 20.0))), Goal) == []
+    # In the overlap and whole, 21 px from the target (farther than the point): hand over.
+    out = sight(h, 3.0, (70.0, 50.0), whole("5", 3.0, (20.0, 20.0)))
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v, goal.through) == ("5", 5.0, 5.0, False)
+    assert statuses(out) == [("handover", "5", 1)]
