@@ -71,7 +71,7 @@ import numpy as np
 
 from relay.atomic import write_atomic
 from relay.detector.collect import CollectSettings, WalkChunk, chunks, save_chunk
-from relay.detector.train import TrainSettings
+from relay.detector.train import TrainSettings, torch_threads
 
 MANIFEST_VERSION = 1
 STAGES_POSITION = ["position", "refiner"]
@@ -156,7 +156,7 @@ def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
     import torch
 
     install_dir, cam, collect, train, scenario = job
-    torch.set_num_threads(train.threads)
+    torch.set_num_threads(train.threads)  # resolved by install_many: never 0 here
     inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
     try:
         return cam, inst.camera(cam), ""
@@ -176,13 +176,16 @@ def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,
                  say: Callable[[str], None] | None = None,
                  bar: ProgressBar | None = None) -> dict[str, dict[str, Any] | str]:
     """The whole install of several simulated cameras, ``jobs`` at a time in worker
-    processes (training uses ``train.threads`` threads each, one by default, so ``jobs`` up
-    to the number of cores divides the wall time). Every camera gets a world of its own, so
-    its result does not depend on ``jobs`` or on the order. Returns, per camera, its result
-    or the error that stopped it; one camera's failure does not stop the others."""
+    processes (training uses ``train.threads`` threads each, by default the cores divided
+    by ``jobs``, so ``jobs`` up to the number of cores divides the wall time). Every camera
+    gets a world of its own, so its result does not depend on ``jobs`` or on the order.
+    Returns, per camera, its result or the error that stopped it; one camera's failure does
+    not stop the others."""
     say = say or (lambda text: print(text, flush=True))
     results: dict[str, dict[str, Any] | str] = {}
     jobs = max(1, min(jobs, len(cams)))
+    # Every core by default, shared out among the installs running side by side.
+    train = dataclasses.replace(train, threads=torch_threads(train.threads, jobs))
     work = [(install_dir, cam, collect, train, scenario) for cam in cams]
     if jobs == 1:
         for cam in cams:
@@ -248,6 +251,21 @@ def apply_overrides(base: T, items: list[str], flag: str) -> T:
 ORIENTATION_ONLY = ("orientation_steps",)
 
 
+#: Settings of how a step runs, not of what it makes: a change to one redoes nothing.
+EXECUTION_ONLY = ("threads",)
+
+
+def same_settings(recorded: Any, settings: dict[str, Any]) -> bool:
+    """Whether a step's recorded settings are ``settings``, execution-only ones aside."""
+    if not isinstance(recorded, dict):
+        return False
+
+    def model(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in d.items() if k not in EXECUTION_ONLY}
+
+    return model(recorded) == model(settings)
+
+
 def position_settings(train: TrainSettings) -> dict[str, Any]:
     """The training settings the position step records and is redone for."""
     return {k: v for k, v in dataclasses.asdict(train).items() if k not in ORIENTATION_ONLY}
@@ -257,7 +275,7 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     positive = {"collect": (collect, ("n_spins", "spin_turns", "spin_rate", "walk_frames",
                                       "walk_speed", "turn_rate", "chunk_frames")),
                 "train": (train, ("batch", "lr", "max_steps", "max_seconds", "eval_every",
-                                  "patience", "patch", "threads"))}
+                                  "patience", "patch"))}
     for flag, (obj, names) in positive.items():
         for name in names:
             if not getattr(obj, name) > 0:
@@ -265,6 +283,9 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if collect.n_negatives < 0 or collect.boundary_margin_px < 0 or collect.settle_frames < 0:
         raise InstallError("--collect n_negatives, boundary_margin_px, settle_frames: "
                            "must be >= 0")
+    if train.threads < 0:
+        raise InstallError(f"--train threads: must be >= 0 (0 = every core), got "
+                           f"{train.threads}")
     if train.orientation_steps < 0:
         raise InstallError(f"--train orientation_steps: must be >= 0 (0 = max_steps), got "
                            f"{train.orientation_steps}")
@@ -362,7 +383,7 @@ class CameraData:
     def is_complete(self, step: str, settings: dict[str, Any], inputs: Any,
                     outputs: Callable[[], Any]) -> bool:
         e = self.entry(step)
-        if not e or not e.get("done") or e.get("settings") != settings \
+        if not e or not e.get("done") or not same_settings(e.get("settings"), settings) \
                 or e.get("inputs") != inputs:
             return False
         try:
@@ -766,7 +787,7 @@ class Installer:
     def _threads(self) -> None:
         import torch
 
-        torch.set_num_threads(self.train.threads)
+        torch.set_num_threads(torch_threads(self.train.threads))
 
 
 def _read_recordings(paths: list[Path]) -> tuple[list[bytes], list[int], tuple[int, int]]:

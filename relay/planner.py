@@ -28,10 +28,11 @@ the next camera ``n`` when the robot's detected centre in ``c`` is within
 ``handover_radius_px`` of the handover point and ``n`` sees the robot (scoring at least
 ``weak_sighting_ratio`` of ``c``'s score), or already within
 ``early_handover_px`` when ``n`` sees the robot at least as close to its next target as the
-handover point is (cutting the corner the point would make) or, onto the last step, sees
-the whole robot while it is in the overlap the edge was learned from (``overlap_px`` of one
-of its co-detections in ``c``): the last camera drives straight to the target from there
-instead of the robot passing a target near the point at cruise speed and turning back.
+handover point is (cutting the corner the point would make) or, onto the last step with
+the target within twice ``handover_radius_px`` of the point, sees the whole robot while it
+is in the overlap the edge was learned from (``overlap_px`` of one of its co-detections in
+``c``): the last camera drives straight to the target from there instead of the robot
+passing the target at cruise speed on the way to the point and turning back.
 Where the edge has a
 homography (``aim_through_overlap``), the step's Goal also carries ``aim``, the next target
 as seen in ``c``'s image: ``c``'s controller drives on past the point towards it, and
@@ -838,11 +839,7 @@ class Relay:
         at_point = near or (t.aimed and t.handover_wait_since is not None)
         overlap = self._in_overlap(edge, here.center) and self._wholly_seen(edge.dst)
         early = (to_point <= self.settings.early_handover_px or (t.aimed and overlap)) and (
-            self._ahead_in_next(t, edge)
-            # Onto the last step from inside the overlap: the last camera drives straight to
-            # the target from there, rather than the robot passing the target at cruise
-            # speed on the way to the point and turning back.
-            or (overlap and t.step + 1 == len(t.route.edges)))
+            self._ahead_in_next(t, edge) or (overlap and self._target_by_point(t, edge)))
         if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
@@ -891,6 +888,18 @@ class Relay:
         b = self.settings.border_px
         x0, y0, x1, y1 = det.bbox
         return x0 >= b and y0 >= b and x1 <= det.width - 1 - b and y1 <= det.height - 1 - b
+
+    def _target_by_point(self, t: _Traversal, edge: HandoverEdge) -> bool:
+        """Whether the edge leads onto the last step and the target lies within twice the
+        handover radius of the edge's point in the last camera. "Ahead" (below) then holds
+        only that close to the target, where the robot arrives at cruise speed on its way to
+        the point and has to turn back; from the overlap the last camera drives straight to
+        the target instead."""
+        assert t.route is not None
+        if t.step + 1 != len(t.route.edges):
+            return False
+        return math.dist(edge.dst_px, (t.goal.u, t.goal.v)) \
+            <= 2 * self.settings.handover_radius_px
 
     def _ahead_in_next(self, t: _Traversal, edge: HandoverEdge) -> bool:
         """Whether the next camera sees the robot at least as close to its own target as the

@@ -133,6 +133,10 @@ def test_interrupted_install_keeps_its_data_and_the_rerun_reuses_completed_steps
     assert [line.split(": ")[1] for line in out.splitlines() if "reused" in line] == [
         "spins", "position", "walk", "orientation"]
     assert (tmp_path / "models" / "7.pt").read_bytes() == model
+    # The thread count says how a step runs, not what it makes: nothing is redone.
+    code, out, _ = relay_install(capsys, "camera", "7", "--dir", d, *TINY, "--train",
+                                 "threads=2")
+    assert code == 0 and out.count("complete, reused") == 4
 
     # Other collection settings would mix two datasets: refused, nothing touched.
     code, _, err = relay_install(capsys, "spins", "--camera", "7", "--dir", d, *TINY,
@@ -479,3 +483,18 @@ def test_walk_over_the_network_then_train_headings(make_bus, router, tmp_path, c
     ck = load_checkpoint(tmp_path / "models" / "c1.pt")
     assert ck.data_summary["stages"] == install.STAGES_ALL and ck.data_summary[
         "heading_labels"] > 0
+
+
+def test_threads_default_to_every_core_shared_among_parallel_installs(monkeypatch):
+    import os
+
+    from relay.detector.train import TrainSettings, torch_threads
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert torch_threads(0) == 8 and torch_threads(0, 2) == 4 and torch_threads(0, 16) == 1
+    assert torch_threads(3) == 3 and torch_threads(3, 2) == 3  # given: as given
+    with pytest.raises(install.InstallError, match="threads"):
+        install.check_settings(install.CollectSettings(), TrainSettings(threads=-1))
+    assert install.same_settings({"lr": 1.0, "threads": 1}, {"lr": 1.0, "threads": 0})
+    assert not install.same_settings({"lr": 1.0, "threads": 1}, {"lr": 2.0, "threads": 1})
+    assert not install.same_settings(None, {"lr": 1.0})

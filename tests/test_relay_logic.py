@@ -578,8 +578,9 @@ def test_without_co_detections_the_aim_is_the_next_target_itself():
 def test_onto_the_last_step_the_overlap_hands_over_even_when_not_ahead():
     """Target (5, 5) in camera 5, 7 px from the edge's point (0, 0) there: "at least as
     close to the target as the point is" would only hold within 7 px of the target, where
-    the robot arrives at cruise speed on its way to the point. Onto the last step a whole
-    sighting by camera 5 while the robot is in the overlap hands over (aiming off)."""
+    the robot arrives at cruise speed on its way to the point. Onto the last step, with the
+    target within twice the handover radius of the point, a whole sighting by camera 5
+    while the robot is in the overlap hands over (aiming off)."""
     h = make(early_handover_px=40)
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
@@ -596,3 +597,18 @@ def test_onto_the_last_step_the_overlap_hands_over_even_when_not_ahead():
     [goal] = of(out, Goal)
     assert (goal.cam, goal.u, goal.v, goal.through) == ("5", 5.0, 5.0, False)
     assert statuses(out) == [("handover", "5", 1)]
+
+
+def test_a_target_away_from_the_point_still_needs_the_robot_ahead():
+    """Target (40, 40) in camera 5, 57 px from the edge's point: a whole sighting in the
+    overlap is not enough (camera 5 may see the robot through a doorway there, with its
+    own way round to the target); the robot must be ahead of the point."""
+    h = make(early_handover_px=40)
+    h.send(K.graph_update(), GraphUpdate(aimed_graph()))
+    see(h, 1.0, c7=(50.0, 50.0))
+    h.send(K.traverse(R), Goal(R, "5", 40.0, 40.0, goal_id="g1", stamp_ns=int(S)))
+    ack(h, 1.0)
+    # Whole and in the overlap, 85 px from the target in 5 (the point: 57 px): no.
+    assert of(sight(h, 2.0, (70.0, 50.0), whole("5", 2.0, (100.0, 100.0))), Goal) == []
+    out = sight(h, 3.0, (70.0, 50.0), whole("5", 3.0, (20.0, 20.0)))  # 28 px: ahead
+    assert [g.cam for g in of(out, Goal)] == ["5"]

@@ -92,7 +92,7 @@ class TrainSettings:
     val_fraction: float = 0.15
     patch: int = 80  # px of the downscaled frame per PositionNet training sample
     neg_share: float = 0.3  # share of position/refiner samples without the robot
-    threads: int = 1
+    threads: int = 0  # torch threads; 0 = every core (parallel installs share them out)
     orient_rotate_deg: float = 45.0  # orientation crops turned by up to this (deg)
     paste_frames: int = 300  # synthetic position frames: spin robots pasted elsewhere
     # Orientation crops squashed vertically by up to exp(+-orient_squash) (label squashed
@@ -101,6 +101,16 @@ class TrainSettings:
     # size (far robots are a few dozen px, upsampled into the crop). 0 / 1: off.
     orient_squash: float = 0.0
     orient_blur: float = 1.0
+
+
+def torch_threads(threads: int, share: int = 1) -> int:
+    """The torch threads for ``threads`` (0: every core, divided among ``share`` installs
+    running side by side)."""
+    if threads > 0:
+        return threads
+    import os
+
+    return max(1, (os.cpu_count() or 1) // max(1, share))
 
 
 def print_progress(stage: str, step: int, total: int, info: dict[str, float]) -> None:
@@ -1002,7 +1012,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     checkpoint, for one camera. Returns the summary (also stored in the checkpoint)."""
     collect = collect or CollectSettings()
     train = train or TrainSettings()
-    torch.set_num_threads(train.threads)
+    torch.set_num_threads(torch_threads(train.threads))
     spec = world.scenario.camera(cam)
     cfg = cfg or DetectorConfig(frame_w=spec.width, frame_h=spec.height_px)
     root = Path(root)
