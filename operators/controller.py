@@ -89,6 +89,8 @@ FIELD_KINDS = ("geodesic", "potential")
 MASK_SOURCES = ("auto", "dir", "query")
 MOTION_MIN_SPEED_SHARE = 0.3  # commands this share of the cruise speed count as driving
 CRUISE_SHARE = 0.98  # commands this share of the cruise speed count as cruising
+STUCK_WINDOW_S = 1.0  # the detector's headings are checked against the commanded turn ...
+STUCK_SHARE = 0.35  # ... and are stuck when they followed less than this share of it
 FORESHORTENING_SAMPLES = 300  # cruise measures of a camera's foreshortening kept (median)
 MIN_FORESHORTENING_SAMPLES = 5  # ... needed before the braking curve uses them
 
@@ -145,6 +147,11 @@ class ControllerOperatorSettings:
     heading_gain: float = setting(
         0.5, "weight of a detection's heading against the heading predicted from the last "
              "one and the commanded turn rate (1 = the detection's alone)")
+    stuck_turn_deg: float = setting(
+        45.0, "when the robot was commanded to turn at least this much in the last second "
+              "and the detector's heading followed less than a third of it (an estimator "
+              "stuck on a few bins, far from the camera), steer by the commanded turn "
+              "alone until it follows again or motion gives the heading (deg; 0 = off)")
     learn_foreshortening: bool = setting(
         True, "measure the camera's foreshortening while the robot cruises and brake for the "
               "goal on the floor's scale down the image, not the robot width's across it "
@@ -239,7 +246,8 @@ class ControllerOperatorSettings:
         if not (math.isfinite(self.motion_min_px) and self.motion_min_px > 0):
             raise ValueError(f"motion_min_px must be > 0 px, got {self.motion_min_px}")
         require_finite(self, "probe_after_s", "probe_s", "probe_speed",
-                       "probe_clearance_widths", "offset_radius_px", at_least=0)
+                       "probe_clearance_widths", "offset_radius_px", "stuck_turn_deg",
+                       at_least=0)
         if self.probe_after_s > 0 and not 0 < self.probe_speed <= self.linear_speed:
             raise ValueError(f"probe_speed must be in (0, linear_speed], got "
                              f"{self.probe_speed}")
@@ -294,6 +302,10 @@ class Target:
     heading_offset: float | None = None  # rad, motion minus estimate where it was learnt
     offset_at: tuple[float, float] | None = None  # px, where heading_offset was learnt
     cruise_since: int | None = None  # stamp since which every command was at cruise speed
+    turned: float = 0.0  # rad, image heading change the commands since taking it asked for
+    #: (stamp_ns, detector heading or None, turned) per detection: see _estimate_stuck
+    turn_log: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
+    from_motion: bool = False  # the last fused heading is the direction of motion
 
 
 @dataclass
@@ -616,7 +628,9 @@ class Controller:
         if heading is None:  # no heading yet: cannot steer, but the robot is not lost
             t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
             return out + self._hold(det.stamp_ns)
-        heading = self._filtered_heading(t, heading, det.stamp_ns)
+        heading = self._filtered_heading(
+            t, heading, det.stamp_ns,
+            trust=t.from_motion or not self._estimate_stuck(t, det))
         probe = self._probe(t, state, det)
         if probe is not None:
             return out + probe
@@ -660,6 +674,7 @@ class Controller:
         The detector's estimate is kept otherwise: it follows turns without lag."""
         s = self.settings
         estimate = self._corrected(t, det)
+        t.from_motion = estimate is None  # then the caller steers by the last motion
         window = round(s.motion_window_s * 1e9)
         if window <= 0 or t.driving_since is None or det.stamp_ns - t.driving_since < window:
             return estimate
@@ -677,6 +692,7 @@ class Controller:
         if det.heading is not None:  # remembered for turning on the spot nearby
             t.heading_offset, t.offset_at = wrap_angle(motion - det.heading), det.center
         self.heading_overrides += 1
+        t.from_motion = True
         return motion
 
     def _foreshortening(self, t: Target, state: CameraState, det: Detection,
@@ -739,16 +755,41 @@ class Controller:
         t.last_cmd, t.last_cmd_stamp = (v, 0.0), stamp
         return [self._cmd(v, 0.0, stamp, t.cam)]
 
-    def _filtered_heading(self, t: Target, measured: float, stamp_ns: int) -> float:
+    def _estimate_stuck(self, t: Target, det: Detection) -> bool:
+        """Whether the detector's heading failed to follow the turn the controller commanded
+        over the last ``STUCK_WINDOW_S`` (at least ``stuck_turn_deg`` asked, less than
+        ``STUCK_SHARE`` of it shown). Logs this detection's heading and the turn asked for
+        since the last one (the turn rate last sent: steering, a coast or a stop)."""
+        s = self.settings
+        if t.turn_log:
+            dt = (det.stamp_ns - t.turn_log[-1][0]) * 1e-9
+            if 0.0 < dt <= 1.0:
+                t.turned += s.image_yaw_sign * t.sent_w * dt
+        t.turn_log.append((det.stamp_ns, det.heading, t.turned))
+        if s.stuck_turn_deg <= 0 or det.heading is None:
+            return False
+        since = det.stamp_ns - round(STUCK_WINDOW_S * 1e9)
+        then = next(((h, turned) for stamp, h, turned in t.turn_log
+                     if stamp >= since and h is not None), None)
+        if then is None:
+            return False
+        asked = t.turned - then[1]
+        if abs(asked) < math.radians(s.stuck_turn_deg):
+            return False
+        return abs(wrap_angle(det.heading - then[0])) < STUCK_SHARE * abs(asked)
+
+    def _filtered_heading(self, t: Target, measured: float, stamp_ns: int,
+                          trust: bool = True) -> float:
         """The heading predicted from the last one and the commanded turn rate, corrected by
         ``heading_gain`` of the measurement's difference. A detector whose estimate sticks
         to a few bins at some place (or lags) otherwise makes the robot swing from side
-        to side; the turn the controller itself commanded is known."""
+        to side; the turn the controller itself commanded is known. ``trust=False`` (the
+        estimate is stuck: :meth:`_estimate_stuck`): the prediction alone."""
         s = self.settings
-        gain = s.heading_gain
+        gain = s.heading_gain if trust else 0.0
         dt = (stamp_ns - t.heading_stamp) * 1e-9 if t.heading_stamp is not None else math.inf
         if gain >= 1.0 or t.heading_est is None or not 0.0 < dt <= 1.0:
-            estimate = measured
+            estimate = measured  # nothing to predict from: the measurement, trusted or not
         else:  # the turn rate last sent: a steering command, a coast's repeat or a stop
             predicted = t.heading_est + s.image_yaw_sign * t.sent_w * dt
             estimate = wrap_angle(predicted + gain * wrap_angle(measured - predicted))

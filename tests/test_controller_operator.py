@@ -576,15 +576,29 @@ def drive_toy_robot(h, stuck_heading: float, radius_px: float = 25.0,
 @pytest.mark.parametrize("stuck_heading", [2.5, -2.0, 0.5])
 def test_a_forward_probe_frees_a_robot_whose_heading_estimate_is_stuck(mask_dir,
                                                                        stuck_heading):
-    # Without the probe it turns on the spot chasing an estimate that never moves.
-    state, detail, (u, v) = drive_toy_robot(make(mask_dir, probe_after_s=0.0), stuck_heading)
+    # Without the probe (and without noticing the estimate is stuck) it turns on the spot
+    # chasing an estimate that never moves.
+    state, detail, (u, v) = drive_toy_robot(
+        make(mask_dir, probe_after_s=0.0, stuck_turn_deg=0.0), stuck_heading)
     assert state == "failed" and detail.startswith("stuck") and math.dist((u, v), (40, 20)) < 25
     # With it, the robot drives ahead a little, the motion shows where it faces, and it
     # gets out of the bad place and on to the goal.
-    h = make(mask_dir)
+    h = make(mask_dir, stuck_turn_deg=0.0)
     state, detail, (u, v) = drive_toy_robot(h, stuck_heading)
     assert state == "succeeded", detail
     assert math.dist((u, v), (40, 100)) < 5 and h.operator.heading_overrides > 0
+
+
+@pytest.mark.parametrize("stuck_heading", [2.5, -2.0, 0.5])
+def test_an_estimate_that_does_not_follow_the_commanded_turn_is_steered_past(mask_dir,
+                                                                            stuck_heading):
+    """The same stuck estimator, no probe: the estimate stays put while the controller
+    turns the robot, so the controller steers by the turn it commanded (the prediction)
+    until the robot drives and its motion gives the heading."""
+    h = make(mask_dir, probe_after_s=0.0)
+    state, detail, (u, v) = drive_toy_robot(h, stuck_heading)
+    assert state == "succeeded", detail
+    assert math.dist((u, v), (40, 100)) < 5
 
 
 def test_probe_settings_are_checked():
