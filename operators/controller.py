@@ -628,9 +628,9 @@ class Controller:
         if heading is None:  # no heading yet: cannot steer, but the robot is not lost
             t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
             return out + self._hold(det.stamp_ns)
-        heading = self._filtered_heading(
-            t, heading, det.stamp_ns,
-            trust=t.from_motion or not self._estimate_stuck(t, det))
+        stuck = self._estimate_stuck(t, det)  # every frame: it logs the commanded turn
+        heading = self._filtered_heading(t, heading, det.stamp_ns,
+                                         trust=t.from_motion or not stuck)
         probe = self._probe(t, state, det)
         if probe is not None:
             return out + probe
