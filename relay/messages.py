@@ -350,6 +350,7 @@ class Status:
     def __post_init__(self) -> None:
         _require(self.state in STATUS_STATES,
                  f"state must be one of {', '.join(STATUS_STATES)}, got {self.state!r}")
+        _require(self.ended_ns >= 0, f"ended_ns must be >= 0, got {self.ended_ns}")
 
 
 @message("camera_info")

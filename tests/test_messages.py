@@ -170,6 +170,12 @@ def test_semantic_validation():
         m.Plan("r", "g", 0, (m.PlanStep("7", 0, 0, "8"), m.PlanStep("4", 0, 0)))
     with pytest.raises(ValueError, match="state must be"):
         m.Status("r", 0, "dancing")
+    with pytest.raises(ValueError, match="ended_ns"):
+        m.Status("r", 10, "succeeded", ended_ns=-1)
+    # A status from a reader of an older minor version (no ended_ns) decodes with 0.
+    old = m.decode(_envelope("status", {"robot": "r", "stamp_ns": 5, "state": "succeeded"},
+                             version=(m.WIRE_MAJOR, 1)))
+    assert old.ended_ns == 0
     with pytest.raises(ValueError, match="not a node"):
         m.CameraGraph(("7",), (m.HandoverEdge("7", "8", (0, 0), (0, 0)),))
     with pytest.raises(ValueError, match="self-loop"):
