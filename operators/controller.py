@@ -305,7 +305,6 @@ class Target:
     turned: float = 0.0  # rad, image heading change the commands since taking it asked for
     #: (stamp_ns, detector heading or None, turned) per detection: see _estimate_stuck
     turn_log: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
-    from_motion: bool = False  # the last fused heading is the direction of motion
 
 
 @dataclass
@@ -616,25 +615,25 @@ class Controller:
             timeout = self._check_stamp_timeout(det.stamp_ns, "lost")
             return out + (timeout or self._hold(det.stamp_ns))
         t.track.append((det.stamp_ns, det.center))
-        heading = self._fused_heading(t, det)
+        heading, from_motion = self._fused_heading(t, det)
         if t.last_center is not None:
             du, dv = det.center[0] - t.last_center[0], det.center[1] - t.last_center[1]
             if math.hypot(du, dv) >= 1.0:
                 t.motion_heading = math.atan2(dv, du)
         t.last_center = det.center
         if heading is None:
-            heading = t.motion_heading
+            heading, from_motion = t.motion_heading, True
         state = self.cams[t.cam]
         if heading is None:  # no heading yet: cannot steer, but the robot is not lost
             t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
             return out + self._hold(det.stamp_ns)
         stuck = self._estimate_stuck(t, det)  # every frame: it logs the commanded turn
         heading = self._filtered_heading(t, heading, det.stamp_ns,
-                                         trust=t.from_motion or not stuck)
-        probe = self._probe(t, state, det)
+                                         trust=from_motion or not stuck)
+        width_px = _robot_width_px(state, det)
+        probe = self._probe(t, det, width_px)
         if probe is not None:
             return out + probe
-        width_px = _robot_width_px(state, det)
         cmd = state.controller.step(det.center, heading, det.stamp_ns, t.field,
                                     through=t.through,
                                     clearance_bonus_px=self._margin_px(state, det.center[1]),
@@ -667,33 +666,32 @@ class Controller:
         out.append(self._cmd(cmd.v, cmd.w, det.stamp_ns, t.cam))
         return out
 
-    def _fused_heading(self, t: Target, det: Detection) -> float | None:
+    def _fused_heading(self, t: Target, det: Detection) -> tuple[float | None, bool]:
         """The detector's heading, unless the robot has been driving forward for the motion
         window and its centre moved another way (more than ``motion_override_deg``): then
         the direction of motion, the same evidence the installation labelled headings with.
-        The detector's estimate is kept otherwise: it follows turns without lag."""
+        The detector's estimate is kept otherwise: it follows turns without lag. Returns
+        (heading or None, whether it is the direction of motion)."""
         s = self.settings
         estimate = self._corrected(t, det)
-        t.from_motion = estimate is None  # then the caller steers by the last motion
         window = round(s.motion_window_s * 1e9)
         if window <= 0 or t.driving_since is None or det.stamp_ns - t.driving_since < window:
-            return estimate
+            return estimate, False
         start = next((c for stamp, c in t.track if stamp >= det.stamp_ns - window), None)
         if start is None:
-            return estimate
+            return estimate, False
         du, dv = det.center[0] - start[0], det.center[1] - start[1]
         if math.hypot(du, dv) < s.motion_min_px:
-            return estimate
+            return estimate, False
         motion = math.atan2(dv, du)
         if det.heading is not None and abs(wrap_angle(det.heading - motion)) <= math.radians(
                 s.motion_override_deg):
             t.heading_offset = t.offset_at = None  # the estimator is right here
-            return det.heading
+            return det.heading, False
         if det.heading is not None:  # remembered for turning on the spot nearby
             t.heading_offset, t.offset_at = wrap_angle(motion - det.heading), det.center
         self.heading_overrides += 1
-        t.from_motion = True
-        return motion
+        return motion, True
 
     def _foreshortening(self, t: Target, state: CameraState, det: Detection,
                         width_px: float | None) -> float | None:
@@ -727,9 +725,10 @@ class Controller:
             return det.heading
         return wrap_angle(det.heading + t.heading_offset)
 
-    def _probe(self, t: Target, state: CameraState, det: Detection) -> list | None:
+    def _probe(self, t: Target, det: Detection, width: float | None) -> list | None:
         """A forward probe's command, while one runs or when one starts (see
-        ``probe_after_s``); None to steer as usual."""
+        ``probe_after_s``; ``width``: the robot's width in px there); None to steer as
+        usual."""
         s = self.settings
         stamp = det.stamp_ns
         since_probe = math.inf if t.probe_stamp is None else stamp - t.probe_stamp
@@ -739,7 +738,6 @@ class Controller:
         if (wait <= 0 or t.progress_stamp is None or t.driving_since is not None
                 or stamp - t.progress_stamp < wait or since_probe < wait):
             return None
-        width = _robot_width_px(state, det)
         if width is None or t.field.clearance(*det.center) < s.probe_clearance_widths * width:
             return None
         self.ctx.log.info("camera %s: no progress for %.1f s at (%.0f, %.0f): probing "

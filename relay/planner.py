@@ -837,9 +837,12 @@ class Relay:
         near = to_point <= self.settings.handover_radius_px
         # Stopped at the end of an aimed drive (see _aim) counts as at the point.
         at_point = near or (t.aimed and t.handover_wait_since is not None)
-        overlap = self._in_overlap(edge, here.center) and self._wholly_seen(edge.dst)
+        by_point = self._target_by_point(t, edge)
+        # The overlap test scans the edge's co-detections: only where it can matter.
+        overlap = ((t.aimed or by_point) and self._in_overlap(edge, here.center)
+                   and self._wholly_seen(edge.dst))
         early = (to_point <= self.settings.early_handover_px or (t.aimed and overlap)) and (
-            self._ahead_in_next(t, edge) or (overlap and self._target_by_point(t, edge)))
+            self._ahead_in_next(t, edge) or (by_point and overlap))
         if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
