@@ -168,7 +168,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 #: bounded by steps, not by CPU seconds, so the detectors do not depend on the machine's
 #: load (a loaded machine gets fewer steps per CPU second); the seconds are a backstop.
 DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "150",
-                   "--train", "max_steps=300", "--train", "orientation_steps=900",
+                   "--train", "max_steps=300", "--train", "orientation_steps=1200",
                    "--train", "max_seconds=120")
 
 

@@ -62,6 +62,7 @@ from relay.experiment import (
 END_STATES = ("succeeded", "failed", "aborted")
 ROBOT = "tb2"
 GRAPH_STATE_VERSION = 1
+GRAPH_WALK_MARGIN_PX = 12  # px the graph walks keep inside the learned masks (see _learn_graph)
 MASK_FRAMES = 5  # frames whose median is segmented, as `relay run drivable-setup` does
 TARGET_CLEARANCE_M = 0.45  # destinations this far from obstacles (eval_relay's choice)
 TARGET_MARGIN_PX = 40.0  # and the whole robot this far inside the image
@@ -715,7 +716,10 @@ class Experiment:
         from relay.messages import Status, encode
 
         s = self.s
-        base = CollectSettings()
+        # The graph's walks keep the fixed margin the experiment's figures were measured
+        # with (on learned masks); the install walk's margin in box widths is not theirs.
+        base = CollectSettings(boundary_margin_px=GRAPH_WALK_MARGIN_PX,
+                               boundary_margin_widths=0.0)
         rng = random.Random(s.seed)
         deadline = time.perf_counter() + s.graph_wall_s
         detectors = {}

@@ -283,6 +283,9 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if collect.n_negatives < 0 or collect.boundary_margin_px < 0 or collect.settle_frames < 0:
         raise InstallError("--collect n_negatives, boundary_margin_px, settle_frames: "
                            "must be >= 0")
+    if not 0 <= collect.boundary_margin_widths < 5:  # NaN fails too
+        raise InstallError(f"--collect boundary_margin_widths: must be in [0, 5) robot "
+                           f"widths, got {collect.boundary_margin_widths}")
     if train.threads < 0:
         raise InstallError(f"--train threads: must be >= 0 (0 = every core), got "
                            f"{train.threads}")
@@ -522,7 +525,8 @@ class Installer:
         return summary
 
     def _walk_settings(self) -> dict[str, Any]:
-        keys = ("walk_frames", "walk_speed", "turn_rate", "boundary_margin_px", "coverage_bias",
+        keys = ("walk_frames", "walk_speed", "turn_rate", "boundary_margin_px",
+                "boundary_margin_widths", "coverage_bias",
                 "coverage_by_floor", "settle_frames", "chunk_frames", "seed")
         return {k: getattr(self.collect, k) for k in keys}
 

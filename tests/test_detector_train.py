@@ -195,6 +195,9 @@ def test_orientation_steps_set_the_estimators_budget_alone() -> None:
     assert position_settings(s) != position_settings(dataclasses.replace(s, max_steps=4))
     with pytest.raises(InstallError, match="orientation_steps"):
         check_settings(CollectSettings(), dataclasses.replace(s, orientation_steps=-1))
+    for bad in (-0.1, math.nan, 5.0):
+        with pytest.raises(InstallError, match="boundary_margin_widths"):
+            check_settings(CollectSettings(boundary_margin_widths=bad), s)
 
 
 class _TruthDetector:

@@ -84,7 +84,9 @@ def floor_walk(by_floor: bool, seed: int, frames: int = 3000) -> float:
     """Share of the walk's frames on the far half of the floor (depth over 4 m), which is
     half the floor but a tenth of the image region."""
     mask = floor_region()
-    s = CollectSettings(coverage_bias=0.9, coverage_by_floor=by_floor)
+    # The aiming alone, under the fixed margin: with the default margin in box widths the
+    # walk already reaches the far floor, and aiming by floor area adds nothing here.
+    s = CollectSettings(coverage_bias=0.9, coverage_by_floor=by_floor, boundary_margin_widths=0)
     walker = _Walker(mask, s, FPS, np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 100)
     x, y, yaw = 0.0, 2.0, float(rng.uniform(-math.pi, math.pi))
@@ -126,3 +128,67 @@ def test_the_box_scale_model_is_linear_in_the_pixel_and_waits_for_enough_boxes()
     assert got[1] == pytest.approx(2 * max(seen), rel=1e-9)
     scale.add((0.0, 0.0), (0.0, math.nan, 1.0, 1.0))  # a box without a height is ignored
     assert scale.n == SCALE_MIN_BOXES
+
+
+def floor_walk_reach(margin_px: int, margin_widths: float, seed: int,
+                     frames: int = 3000) -> tuple[float, int]:
+    """(share of frames on the farthest sixth of the floor, frames past the floor's edge)
+    for a walk with a boundary margin of ``margin_px`` plus ``margin_widths`` box widths."""
+    mask = floor_region()
+    s = CollectSettings(coverage_bias=0.9, boundary_margin_widths=margin_widths)
+    # The walk boundary: the floor eroded by margin_px, as walk_boundary does.
+    k = 2 * margin_px + 1
+    region = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    walker = _Walker(region, s, FPS, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 100)
+    x, y, yaw = 0.0, 2.0, float(rng.uniform(-math.pi, math.pi))
+    far = past = 0
+    for _ in range(frames):
+        u, v = project(x, y)
+        h = FOCAL_PX * ROBOT_HEIGHT_M / y
+        lin, ang = walker.command(True, (u, v), (u - h / 2, v - h, u + h / 2, v))
+        yaw += ang / FPS
+        # The base needs a few cm to stop: it goes on at half speed for one more frame.
+        x = min(max(x + lin / FPS * math.cos(yaw), FLOOR_X[0] - 0.3), FLOOR_X[1] + 0.3)
+        y = min(max(y + lin / FPS * math.sin(yaw), FLOOR_Y[0] - 0.3), FLOOR_Y[1] + 0.3)
+        far += y > FLOOR_Y[1] - (FLOOR_Y[1] - FLOOR_Y[0]) / 6
+        past += not (FLOOR_X[0] <= x <= FLOOR_X[1] and FLOOR_Y[0] <= y <= FLOOR_Y[1])
+    return far / frames, past
+
+
+def test_a_margin_in_box_widths_walks_the_far_floor_a_fixed_one_keeps_off():
+    # 12 px is 0.1 of the robot's width near the camera and 0.7 of it on the far edge.
+    fixed = [floor_walk_reach(12, 0.0, seed) for seed in range(3)]
+    scaled = [floor_walk_reach(2, 0.15, seed) for seed in range(3)]
+    assert np.mean([f for f, _ in scaled]) > 1.3 * np.mean([f for f, _ in fixed]), (fixed, scaled)
+    # ... and it does not drive past the floor's edge more for it.
+    assert sum(p for _, p in scaled) <= sum(p for _, p in fixed) + 10, (fixed, scaled)
+
+
+def test_after_a_turn_a_centre_going_further_out_turns_again_at_once():
+    region = np.zeros((200, 200), np.uint8)
+    region[20:180, 20:180] = 1
+    walker = _Walker(region, CollectSettings(coverage_bias=0.0), FPS,
+                     np.random.default_rng(0))
+    u, v = 185.0, 100.0  # just past the right edge: the walker turns in place
+    lin, ang = walker.command(True, (u, v))
+    assert lin == 0.0 and ang != 0.0
+    while ang != 0.0:  # the turn (the centre stays put)
+        lin, ang = walker.command(True, (u, v))
+    assert lin > 0.0  # driving again, still outside: allowed while it comes back ...
+    back = walker.__class__(region, CollectSettings(coverage_bias=0.0), FPS,
+                            np.random.default_rng(0))
+    # ... as a copy shows that sees the centre come back in: it never turns.
+    lin2, ang2 = back.command(True, (u, v))
+    while ang2 != 0.0:
+        lin2, ang2 = back.command(True, (u, v))
+    for k in range(8):
+        lin2, ang2 = back.command(True, (u - 3.0 * (k + 1), v))
+        assert ang2 == 0.0 and lin2 > 0.0
+    # The first walker sees it go further out, 3 px a frame: it turns within two frames,
+    # not after the whole grace period (1.5 s, 15 frames).
+    for k in range(3):
+        lin, ang = walker.command(True, (u + 3.0 * (k + 1), v))
+        if ang != 0.0:
+            break
+    assert ang != 0.0 and lin == 0.0, k

@@ -60,7 +60,12 @@ class CollectSettings:
     walk_frames: int = 2400  # frames of random walk (4 min at 10 fps)
     walk_speed: float = 0.3  # m/s straight-line speed
     turn_rate: float = 1.5  # rad/s when turning at the boundary
-    boundary_margin_px: int = 12  # drivable mask eroded by this much -> walk boundary
+    boundary_margin_px: int = 2  # drivable mask eroded by this much -> walk boundary
+    # ... and the centre turns this many of its box widths inside that boundary: a margin
+    # on the floor's scale, wide near the camera, narrow far away. A fixed margin in px
+    # (12 px before) kept the walk off the far floor by walls and doorways, where the robot
+    # is small, and the orientation estimator failed there. 0: the fixed margin alone.
+    boundary_margin_widths: float = 0.15
     settle_frames: int = 4  # frames after a turn before motion counts as straight
     # Share of boundary turns aimed at the least visited part of the walk region (the rest
     # random): a purely random walk keeps to some parts of a view and leaves the robot
@@ -347,6 +352,7 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
 COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
 YAW_SIGN_MAX_RAD = 2.6  # a turn this large or larger shows no clear sign in the image
 YAW_TEACHING_MAX_RAD = 2.45  # random turns stay below this until the sign is known
+GRACE_SLACK_PX = 3.0  # a centre this much further out after a turn is leaving, not noise
 SCALE_MIN_BOXES = 30  # detections before the box-size model weights cells by floor area
 SCALE_PIXEL_STEP = 4  # every 4th region pixel (each way) sums a cell's floor area
 
@@ -391,6 +397,14 @@ class _Walker:
         self.turn_left = 0  # frames of turning still to do
         self.turn_w = 0.0
         self.grace = 0  # frames after a turn during which leaving the boundary is tolerated
+        # ... while the centre comes back (px from the region, the least since the turn):
+        # a turn that left the robot facing further out must not drive it into the wall.
+        self.grace_closest = math.inf
+        # px from each pixel outside the region to the region (0 inside), and from each
+        # pixel inside it to the nearest pixel outside (0 outside)
+        inside = (np.asarray(boundary) > 0).astype(np.uint8)
+        self.outside_px = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        self.inside_px = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         self.unseen = 0
         self.straight_for = 0
         # Visits per cell of a COVERAGE_CELLS x COVERAGE_CELLS grid over the region's box.
@@ -474,16 +488,33 @@ class _Walker:
                            minlength=COVERAGE_CELLS ** 2).reshape(self.visits.shape)
         return area / area[self.cell_free].mean()
 
-    def inside(self, c: tuple[float, float]) -> bool:
+    def shortfall(self, c: tuple[float, float], width: float | None = None) -> float:
+        """px the centre ``c`` lacks to be inside the region by the margin its box width
+        (px) asks for (``boundary_margin_widths``); <= 0 when it is."""
         h, w = self.b.shape
-        iu, iv = round(c[0]), round(c[1])
-        return 0 <= iu < w and 0 <= iv < h and bool(self.b[iv, iu])
+        iu, iv = min(max(round(c[0]), 0), w - 1), min(max(round(c[1]), 0), h - 1)
+        off = abs(c[0] - iu) + abs(c[1] - iv) if not (0 <= round(c[0]) < w and
+                                                       0 <= round(c[1]) < h) else 0.0
+        need = self.s.boundary_margin_widths * width if width and math.isfinite(width) else 0.0
+        if off > 0.0 or not self.b[iv, iu]:
+            return need + float(self.outside_px[iv, iu]) + max(off, 1.0)
+        return need - float(self.inside_px[iv, iu])  # the region's edge pixels: 1
+
+    def inside(self, c: tuple[float, float], width: float | None = None) -> bool:
+        return self.shortfall(c, width) <= 0.0
+
+    def _coming_back(self, shortfall: float) -> bool:
+        """Whether a centre short of the region (by ``shortfall`` px) is no further from it
+        than any centre since the last turn (within GRACE_SLACK_PX of detection noise)."""
+        self.grace_closest = min(self.grace_closest, shortfall)
+        return shortfall <= self.grace_closest + GRACE_SLACK_PX
 
     def _start_turn(self, angle: float) -> None:
         w = math.copysign(self.s.turn_rate, angle)
         self.turn_w = w
         self.turn_left = max(1, round(abs(angle) / self.s.turn_rate * self.fps))
         self.grace = round(1.5 * self.fps)
+        self.grace_closest = math.inf
         self.straight_for = 0
 
     def command(self, seen: bool, center: tuple[float, float] | None,
@@ -499,10 +530,14 @@ class _Walker:
         if self.turn_left > 0:
             self.turn_left -= 1
             return 0.0, self.turn_w
+        lost = not seen and self.unseen >= 3
+        width = float(box[2] - box[0]) if box is not None else None
+        short = self.shortfall(center, width) if seen and center is not None else 0.0
+        out = short > 0.0
         if self.grace > 0:
             self.grace -= 1
-        lost = not seen and self.unseen >= 3
-        out = seen and center is not None and not self.inside(center)
+            if out and not self._coming_back(short):
+                self.grace = 0
         if (lost or out) and self.grace == 0:
             aimed = None
             if not lost and center is not None and self.rng.random() < self.s.coverage_bias:
