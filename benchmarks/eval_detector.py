@@ -238,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cameras", nargs="*", help="camera ids (default: all)")
     ap.add_argument("--out", type=Path, help="dataset/checkpoint dir (default: a temp dir)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads for training")
-    ap.add_argument("--n-eval", type=int, default=400, help="frames with the robot per camera")
+    # 1600 frames are ~40-60 trajectories: at 400 (~10-15) the p95 heading error is set by
+    # one or two trajectories, and two evaluation seeds differed by up to a factor of two.
+    ap.add_argument("--n-eval", type=int, default=1600, help="frames with the robot per camera")
     ap.add_argument("--n-neg", type=int, default=200, help="frames without it per camera")
     ap.add_argument("--train-seconds", type=float, default=TrainSettings().max_seconds,
                     help="s of CPU time at most per model")

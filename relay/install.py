@@ -521,7 +521,8 @@ class Installer:
         data.finish("walk", settings, inputs, walk_outputs(data, self.collect.walk_frames),
                     _jsonable(summary), time.perf_counter() - t0)
         self.say(f"camera {cam}: walk: {summary['walk_frames']} frames "
-                 f"({summary['walk_new']} new) in {time.perf_counter() - t0:.1f} s")
+                 f"({summary['walk_new']} new, {summary['walk_blocked_turns']} turns where "
+                 f"the robot was blocked) in {time.perf_counter() - t0:.1f} s")
         return summary
 
     def _walk_settings(self) -> dict[str, Any]:
@@ -1107,6 +1108,7 @@ def network_walk(bus: Any, keys: Any, cam: str, robot: str, root: Path, detector
     return {"walk_frames": int(s.walk_frames), "walk_new": n_new,
             "walk_seen_share": round(1 - lost_frames / max(n_new, 1), 3),
             "walk_skipped_frames": slot.skipped, "walk_bad_payloads": slot.bad,
+            "walk_blocked_turns": walker.blocked_turns,
             "walk_s": round((stamps[-1] - stamps[0]) / 1e9, 1) if len(stamps) > 1 else 0.0}
 
 

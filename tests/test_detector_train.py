@@ -188,9 +188,11 @@ def test_orientation_steps_set_the_estimators_budget_alone() -> None:
     s = TrainSettings(max_steps=3, orientation_steps=5, batch=8, eval_every=1, patience=10,
                       max_seconds=40)
     torch.manual_seed(0)
-    out = train_orientation(DetectorModel(DetectorConfig()), data, s, cb=lambda *_: None,
-                            attempts=1)
+    model = DetectorModel(DetectorConfig())
+    out = train_orientation(model, data, s, cb=lambda *_: None, attempts=1)
     assert out["orientation_steps"] == 5
+    # Trained channels-last, handed back in the layout inference and checkpoints expect.
+    assert all(p.is_contiguous() for p in model.orientation.parameters())
     assert position_settings(s) == position_settings(dataclasses.replace(s, orientation_steps=0))
     assert position_settings(s) != position_settings(dataclasses.replace(s, max_steps=4))
     with pytest.raises(InstallError, match="orientation_steps"):

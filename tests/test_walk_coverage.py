@@ -80,32 +80,26 @@ def floor_region() -> np.ndarray:
     return mask
 
 
-def floor_walk(by_floor: bool, seed: int, frames: int = 3000) -> float:
-    """Share of the walk's frames on the far half of the floor (depth over 4 m), which is
-    half the floor but a tenth of the image region."""
+def test_turns_aimed_by_floor_area_weigh_the_far_floor_by_its_area():
+    # Once the walk's boxes give the scale, a cell's weight is the floor area it shows
+    # (the sum of 1/h^2 over its pixels): the far cells, a thin band of the image, weigh
+    # far more per pixel than the near ones; by image area every cell weighs the same.
     mask = floor_region()
-    # The aiming alone, under the fixed margin: with the default margin in box widths the
-    # walk already reaches the far floor, and aiming by floor area adds nothing here.
-    s = CollectSettings(coverage_bias=0.9, coverage_by_floor=by_floor, boundary_margin_widths=0)
-    walker = _Walker(mask, s, FPS, np.random.default_rng(seed))
-    rng = np.random.default_rng(seed + 100)
-    x, y, yaw = 0.0, 2.0, float(rng.uniform(-math.pi, math.pi))
-    far = 0
-    for _ in range(frames):
-        u, v = project(x, y)
-        h = FOCAL_PX * ROBOT_HEIGHT_M / y  # the detected box shrinks with depth
-        lin, ang = walker.command(True, (u, v), (u - h / 2, v - h, u + h / 2, v))
-        yaw += ang / FPS
-        x = min(max(x + lin / FPS * math.cos(yaw), FLOOR_X[0] - 0.3), FLOOR_X[1] + 0.3)
-        y = min(max(y + lin / FPS * math.sin(yaw), FLOOR_Y[0] - 0.3), FLOOR_Y[1] + 0.3)
-        far += y > (FLOOR_Y[0] + FLOOR_Y[1]) / 2
-    return far / frames
-
-
-def test_turns_aimed_by_floor_area_drive_more_on_the_far_floor_than_by_image_area():
-    by_floor = [floor_walk(True, seed) for seed in range(4)]
-    by_image = [floor_walk(False, seed) for seed in range(4)]
-    assert np.mean(by_floor) > np.mean(by_image) + 0.05, (by_floor, by_image)
+    walkers = {by_floor: _Walker(mask, CollectSettings(coverage_by_floor=by_floor), FPS,
+                                 np.random.default_rng(0)) for by_floor in (True, False)}
+    for walker in walkers.values():
+        for k in range(40):
+            x, y = -1.5 + 3.0 * (k % 5) / 4, 1.5 + 5.0 * (k // 5) / 7
+            u, v = project(x, y)
+            h = FOCAL_PX * ROBOT_HEIGHT_M / y
+            walker.command(True, (u, v), (u - h / 2, v - h, u + h / 2, v))
+    area = walkers[True]._cell_area()
+    assert np.ndim(area) == 2 and walkers[False]._cell_area() == 1.0
+    rows = np.nonzero(walkers[True].cell_free.any(1))[0]
+    pixels = np.array([walkers[True].sample_cell[walkers[True].sample_cell // 6 == r].size
+                       for r in rows], float)
+    per_pixel = np.array([area[r][walkers[True].cell_free[r]].sum() for r in rows]) / pixels
+    assert per_pixel[0] > 10 * per_pixel[-1]  # the top (far) row against the bottom (near)
 
 
 def test_the_box_scale_model_is_linear_in_the_pixel_and_waits_for_enough_boxes():
@@ -192,3 +186,23 @@ def test_after_a_turn_a_centre_going_further_out_turns_again_at_once():
         if ang != 0.0:
             break
     assert ang != 0.0 and lin == 0.0, k
+
+
+def test_a_robot_that_does_not_move_while_driving_straight_turns_round():
+    # Against a door jamb that the boundary does not show: the centre stays put inside.
+    region = np.zeros((200, 200), np.uint8)
+    region[20:180, 20:180] = 1
+    walker = _Walker(region, CollectSettings(coverage_bias=0.0), FPS,
+                     np.random.default_rng(0))
+    box = (90.0, 80.0, 110.0, 100.0)  # 20 px wide: blocked below 2 px in a second
+    commands = [walker.command(True, (100.0 + 0.05 * (k % 3), 100.0), box)
+                for k in range(40)]
+    first_turn = next(k for k, (_, ang) in enumerate(commands) if ang != 0.0)
+    # Settling frames, then one second of straight driving that went nowhere.
+    assert first_turn <= CollectSettings().settle_frames + 12, first_turn
+    assert walker.blocked_turns >= 1
+    # A robot that moves (0.5 px a frame, a far robot driving away) is not blocked.
+    moving = _Walker(region, CollectSettings(coverage_bias=0.0), FPS, np.random.default_rng(0))
+    assert all(moving.command(True, (100.0, 150.0 - 0.5 * k), box)[1] == 0.0
+               for k in range(60))
+    assert moving.blocked_turns == 0

@@ -352,6 +352,9 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
 COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
 YAW_SIGN_MAX_RAD = 2.6  # a turn this large or larger shows no clear sign in the image
 YAW_TEACHING_MAX_RAD = 2.45  # random turns stay below this until the sign is known
+TRACK_FRAMES = 10  # straight-driving centres the walker keeps
+BLOCKED_WIDTHS = 0.08  # a full track that moved less than this many box widths: blocked
+BLOCKED_MIN_PX = 2.0  # ... or less than this (detection noise)
 GRACE_SLACK_PX = 3.0  # a centre this much further out after a turn is leaving, not noise
 SCALE_MIN_BOXES = 30  # detections before the box-size model weights cells by floor area
 SCALE_PIXEL_STEP = 4  # every 4th region pixel (each way) sums a cell's floor area
@@ -431,6 +434,7 @@ class _Walker:
             self.sample_cell = cell[pick]
         self.scale = BoxScale()
         self.track: list[tuple[float, float]] = []  # centres while driving straight
+        self.blocked_turns = 0  # turns because the robot did not move while driving
         # How a turn shows in the image: +1 or -1 per observed turn (image direction change
         # over commanded angle), summed; a camera looking down gives -1, a mirrored one +1.
         self.yaw_votes = 0
@@ -509,6 +513,16 @@ class _Walker:
         self.grace_closest = min(self.grace_closest, shortfall)
         return shortfall <= self.grace_closest + GRACE_SLACK_PX
 
+    def _blocked(self, width: float | None) -> bool:
+        """Whether the robot, driving straight for the last second (the track is full),
+        moved less than BLOCKED_WIDTHS of its box width: pushing against a wall or a box
+        that the boundary does not show (a door jamb the mask gets wrong). Far away, where
+        the floor is foreshortened, driving away moves the centre ~0.25 widths a second."""
+        if len(self.track) < TRACK_FRAMES or not width or not math.isfinite(width):
+            return False
+        moved = math.dist(self.track[0], self.track[-1])
+        return moved < max(BLOCKED_MIN_PX, BLOCKED_WIDTHS * width)
+
     def _start_turn(self, angle: float) -> None:
         w = math.copysign(self.s.turn_rate, angle)
         self.turn_w = w
@@ -538,13 +552,17 @@ class _Walker:
             self.grace -= 1
             if out and not self._coming_back(short):
                 self.grace = 0
-        if (lost or out) and self.grace == 0:
+        blocked = self._blocked(width)
+        self.blocked_turns += blocked
+        if ((lost or out) and self.grace == 0) or blocked:
             aimed = None
-            if not lost and center is not None and self.rng.random() < self.s.coverage_bias:
+            if not (lost or blocked) and center is not None and \
+                    self.rng.random() < self.s.coverage_bias:
                 aimed = self._aimed_turn(center)
             if aimed is not None:
                 angle = aimed
-            elif lost:  # it drove out of sight: turn round and come back the way it went
+            elif lost or blocked:  # out of sight, or against something the mask does not
+                # show: turn round and come back the way it went
                 angle = (math.pi + self.rng.uniform(-0.3, 0.3)) * self.rng.choice([-1, 1])
             else:  # a random turn, biased to turn away (90..270 deg) so the walk goes on;
                 # until a turn has shown how turns look in the image, one of 90..140 deg,
@@ -561,7 +579,7 @@ class _Walker:
         self.straight_for += 1
         if seen and center is not None and self.straight_for > self.s.settle_frames:
             self.track.append(center)
-            del self.track[:-10]  # the last second of straight driving
+            del self.track[:-TRACK_FRAMES]  # the last second of straight driving (at 10 fps)
             if self.before_turn is not None:  # until the direction after the turn shows
                 self._learn_yaw_sign()
         return self.s.walk_speed, 0.0
@@ -683,4 +701,5 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
             "walk_seen_share": round(len(err) / max(n_new, 1), 3),
             "walk_missed_fully_visible": int(missed),
             **_label_error_summary(label_err),
+            "walk_blocked_turns": walker.blocked_turns,
             "collisions": len(world.collisions)}
