@@ -521,8 +521,8 @@ class Installer:
         data.finish("walk", settings, inputs, walk_outputs(data, self.collect.walk_frames),
                     _jsonable(summary), time.perf_counter() - t0)
         self.say(f"camera {cam}: walk: {summary['walk_frames']} frames "
-                 f"({summary['walk_new']} new, {summary['walk_blocked_turns']} turns where "
-                 f"the robot was blocked) in {time.perf_counter() - t0:.1f} s")
+                 f"({summary['walk_new']} new; turned round {summary['walk_blocked_turns']} "
+                 f"time(s) where the robot was blocked) in {time.perf_counter() - t0:.1f} s")
         return summary
 
     def _walk_settings(self) -> dict[str, Any]:

@@ -145,7 +145,7 @@ def test_interrupted_install_keeps_its_data_and_the_rerun_reuses_completed_steps
     # Damaged outputs are not reused: a lost walk chunk is collected again.
     chunks(root, "walk")[-1].unlink()
     code, out, _ = relay_install(capsys, "walk", "--camera", "7", "--dir", d, *TINY)
-    assert code == 0 and "walk: 300 frames (150 new)" in out
+    assert code == 0 and "walk: 300 frames (150 new;" in out
 
 
 def test_install_all_installs_every_camera_of_the_scenario(capsys, tmp_path, monkeypatch):
@@ -195,10 +195,11 @@ def test_install_all_refuses_bad_jobs(capsys, tmp_path):
 
 def test_ctrl_c_stops_a_collection_cleanly_and_the_rerun_continues(children, tmp_path,
                                                                     capsys):
-    # Ten spins: seconds of collection left after the first, so the interrupt lands in the
-    # middle even on a loaded machine.
+    # Ten spins of three turns: ~6 s of collection left after the first (one turn each
+    # left ~2 s, and a CI machine busy with another test run read the progress line late),
+    # so the interrupt lands in the middle even on a loaded machine.
     args = ["spins", "--camera", "7", "--dir", str(tmp_path), "--collect", "n_spins=10",
-            "--collect", "spin_turns=1.0", "--collect", "n_negatives=10"]
+            "--collect", "spin_turns=3.0", "--collect", "n_negatives=10"]
     proc = children.relay("install", *args)
     assert children.wait_for(proc, "] 1/10", timeout=60)  # the first spin is on disk
     proc.send_signal(signal.SIGINT)
