@@ -78,6 +78,10 @@ class Signal:
             return self._cond.wait_for(predicate, timeout)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Children:
     """Child processes a test starts; their output is read in the background (so a test can
     wait for a line with a timeout), and all are killed and reaped at teardown."""
@@ -89,6 +93,9 @@ class Children:
 
     def relay(self, *args: str, **kwargs) -> subprocess.Popen:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # Ctrl-C as from a terminal: a test run started in the background (`cmd &` in a
+        # script) hands its children SIGINT ignored, and Python then keeps ignoring it.
+        kwargs.setdefault("preexec_fn", _default_sigint)
         proc = subprocess.Popen([sys.executable, "-m", "relay", *args], cwd=REPO, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 **kwargs)
