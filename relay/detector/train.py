@@ -139,7 +139,7 @@ def photometric(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def _to_input(y: np.ndarray) -> torch.Tensor:
     """float (B, H, W, 3) in [0, 255] -> network input (B, 3, H, W) in [-0.5, 0.5]."""
     # Channels last: the layout the HxWx3 images already have, and the one torch's CPU
-    # convolutions train fastest in (~25 % faster steps than NCHW here).
+    # convolutions train fastest in (benchmarks/bench_train_layout.py: 11-30 % faster).
     return (torch.from_numpy(y).permute(0, 3, 1, 2).div_(255.0).sub_(0.5)
             .contiguous(memory_format=torch.channels_last))
 
