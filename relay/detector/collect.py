@@ -496,16 +496,14 @@ class _Walker:
         """px the centre ``c`` lacks to be inside the region by the margin its box width
         (px) asks for (``boundary_margin_widths``); <= 0 when it is."""
         h, w = self.b.shape
-        iu, iv = min(max(round(c[0]), 0), w - 1), min(max(round(c[1]), 0), h - 1)
-        off = abs(c[0] - iu) + abs(c[1] - iv) if not (0 <= round(c[0]) < w and
-                                                       0 <= round(c[1]) < h) else 0.0
+        iu, iv = round(c[0]), round(c[1])
         need = self.s.boundary_margin_widths * width if width and math.isfinite(width) else 0.0
-        if off > 0.0 or not self.b[iv, iu]:
-            return need + float(self.outside_px[iv, iu]) + max(off, 1.0)
+        if not (0 <= iu < w and 0 <= iv < h):  # off the image: via its nearest edge pixel
+            eu, ev = min(max(iu, 0), w - 1), min(max(iv, 0), h - 1)
+            return need + float(self.outside_px[ev, eu]) + abs(iu - eu) + abs(iv - ev)
+        if not self.b[iv, iu]:
+            return need + float(self.outside_px[iv, iu]) + 1.0
         return need - float(self.inside_px[iv, iu])  # the region's edge pixels: 1
-
-    def inside(self, c: tuple[float, float], width: float | None = None) -> bool:
-        return self.shortfall(c, width) <= 0.0
 
     def _coming_back(self, shortfall: float) -> bool:
         """Whether a centre short of the region (by ``shortfall`` px) is no further from it
