@@ -142,7 +142,7 @@ def floor_walk_reach(margin_px: int, margin_widths: float, seed: int,
         h = FOCAL_PX * ROBOT_HEIGHT_M / y
         lin, ang = walker.command(True, (u, v), (u - h / 2, v - h, u + h / 2, v))
         yaw += ang / FPS
-        # The base needs a few cm to stop: it goes on at half speed for one more frame.
+        # Walls 0.3 m past the floor's edge stop the toy robot, as in walk() above.
         x = min(max(x + lin / FPS * math.cos(yaw), FLOOR_X[0] - 0.3), FLOOR_X[1] + 0.3)
         y = min(max(y + lin / FPS * math.sin(yaw), FLOOR_Y[0] - 0.3), FLOOR_Y[1] + 0.3)
         far += y > FLOOR_Y[1] - (FLOOR_Y[1] - FLOOR_Y[0]) / 6
@@ -170,8 +170,7 @@ def test_after_a_turn_a_centre_going_further_out_turns_again_at_once():
     while ang != 0.0:  # the turn (the centre stays put)
         lin, ang = walker.command(True, (u, v))
     assert lin > 0.0  # driving again, still outside: allowed while it comes back ...
-    back = walker.__class__(region, CollectSettings(coverage_bias=0.0), FPS,
-                            np.random.default_rng(0))
+    back = _Walker(region, CollectSettings(coverage_bias=0.0), FPS, np.random.default_rng(0))
     # ... as a copy shows that sees the centre come back in: it never turns.
     lin2, ang2 = back.command(True, (u, v))
     while ang2 != 0.0:
