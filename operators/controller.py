@@ -147,6 +147,14 @@ class ControllerOperatorSettings:
     heading_gain: float = setting(
         0.5, "weight of a detection's heading against the heading predicted from the last "
              "one and the commanded turn rate (1 = the detection's alone)")
+    heading_gate_deg: float = setting(
+        60.0, "a detection's heading further than this from the heading predicted from the "
+              "last one and the commanded turn is an outlier (a front/back confusion, a bad "
+              "estimate of the small robot far from the camera) and is not used, until "
+              "heading_relock_frames in a row agree with each other against the prediction "
+              "(then the prediction was the wrong one); applies while the robot drives "
+              "forward, and not to the heading from motion (deg; 0 = off)")
+    heading_relock_frames: int = setting(5, "see heading_gate_deg (detections)")
     stuck_turn_deg: float = setting(
         45.0, "when the robot was commanded to turn at least this much in the last second "
               "and the detector's heading followed less than a third of it (an estimator "
@@ -251,6 +259,12 @@ class ControllerOperatorSettings:
         if self.probe_after_s > 0 and not 0 < self.probe_speed <= self.linear_speed:
             raise ValueError(f"probe_speed must be in (0, linear_speed], got "
                              f"{self.probe_speed}")
+        if not 0 <= self.heading_gate_deg <= 180:
+            raise ValueError(f"heading_gate_deg must be in [0, 180], got "
+                             f"{self.heading_gate_deg}")
+        if not 1 <= self.heading_relock_frames <= 1000:
+            raise ValueError(f"heading_relock_frames must be in [1, 1000], got "
+                             f"{self.heading_relock_frames}")
         if not 0 <= self.motion_override_deg <= 180:
             raise ValueError(f"motion_override_deg must be in [0, 180], got "
                              f"{self.motion_override_deg}")
@@ -298,6 +312,8 @@ class Target:
     sent_w: float = 0.0  # w (rad/s) of the last command sent: steering, coasting or stop
     heading_est: float | None = None  # filtered image heading (rad), see _filtered_heading
     heading_stamp: int | None = None  # detection stamp of heading_est
+    outliers: int = 0  # detections in a row whose heading the gate rejected ...
+    outlier_heading: float | None = None  # ... and the last of them (rad)
     probe_stamp: int | None = None  # stamp of the last forward probe's start (see probe_s)
     heading_offset: float | None = None  # rad, motion minus estimate where it was learnt
     offset_at: tuple[float, float] | None = None  # px, where heading_offset was learnt
@@ -336,6 +352,8 @@ class Controller:
         self.target: Target | None = None
         self.seq = 0
         self.heading_overrides = 0  # detections steered by the heading from motion
+        self.heading_outliers = 0  # detection headings the gate rejected (heading_gate_deg)
+        self.heading_relocks = 0  # times the gate's rejected headings replaced the estimate
         #: the newest detection of each camera served, to act on at once when a goal for
         #: that camera arrives (a handover): it may have come just before the goal
         self.latest: dict[str, Detection] = {}
@@ -629,7 +647,8 @@ class Controller:
             return out + self._hold(det.stamp_ns)
         stuck = self._estimate_stuck(t, det)  # every frame: it logs the commanded turn
         heading = self._filtered_heading(t, heading, det.stamp_ns,
-                                         trust=from_motion or not stuck)
+                                         trust=from_motion or not stuck,
+                                         gate=not from_motion and t.driving_since is not None)
         width_px = _robot_width_px(state, det)
         probe = self._probe(t, det, width_px)
         if probe is not None:
@@ -777,20 +796,46 @@ class Controller:
         return abs(wrap_angle(det.heading - then[0])) < STUCK_SHARE * abs(asked)
 
     def _filtered_heading(self, t: Target, measured: float, stamp_ns: int,
-                          trust: bool = True) -> float:
+                          trust: bool = True, gate: bool = True) -> float:
         """The heading predicted from the last one and the commanded turn rate, corrected by
         ``heading_gain`` of the measurement's difference. A detector whose estimate sticks
         to a few bins at some place (or lags) otherwise makes the robot swing from side
         to side; the turn the controller itself commanded is known. ``trust=False`` (the
-        estimate is stuck: :meth:`_estimate_stuck`): the prediction alone."""
+        estimate is stuck: :meth:`_estimate_stuck`): the prediction alone.
+
+        With ``gate`` (a detector's heading, not one from motion, while the robot drives
+        forward: then the prediction is the last heading, give or take the small steering
+        turns) a measurement further than ``heading_gate_deg`` from the prediction is an
+        outlier: the prediction alone, until ``heading_relock_frames`` outliers in a row
+        agree with each other, which then replace the estimate. One flipped estimate of a
+        far robot would otherwise stop it a few px from the goal to turn on the spot, where
+        the estimates are no better. Turning on the spot, the image heading need not turn
+        at the commanded rate (perspective), and the measurements are used as before."""
         s = self.settings
         gain = s.heading_gain if trust else 0.0
         dt = (stamp_ns - t.heading_stamp) * 1e-9 if t.heading_stamp is not None else math.inf
         if gain >= 1.0 or t.heading_est is None or not 0.0 < dt <= 1.0:
-            estimate = measured  # nothing to predict from: the measurement, trusted or not
+            estimate = measured  # nothing to predict from (or no filter): the measurement
+            t.outliers, t.outlier_heading = 0, None
         else:  # the turn rate last sent: a steering command, a coast's repeat or a stop
             predicted = t.heading_est + s.image_yaw_sign * t.sent_w * dt
-            estimate = wrap_angle(predicted + gain * wrap_angle(measured - predicted))
+            gate_rad = math.radians(s.heading_gate_deg)
+            if (gate and gate_rad > 0
+                    and abs(wrap_angle(measured - predicted)) > gate_rad):
+                agrees = (t.outlier_heading is not None
+                          and abs(wrap_angle(measured - t.outlier_heading)) <= gate_rad)
+                t.outliers = t.outliers + 1 if agrees else 1
+                t.outlier_heading = measured
+                if t.outliers >= s.heading_relock_frames:
+                    estimate = measured  # the prediction was the wrong one
+                    t.outliers, t.outlier_heading = 0, None
+                    self.heading_relocks += 1
+                else:
+                    estimate = wrap_angle(predicted)
+                    self.heading_outliers += 1
+            else:
+                t.outliers, t.outlier_heading = 0, None
+                estimate = wrap_angle(predicted + gain * wrap_angle(measured - predicted))
         t.heading_est, t.heading_stamp = estimate, stamp_ns
         return estimate
 

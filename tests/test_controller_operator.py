@@ -393,13 +393,47 @@ def test_heading_from_motion_overrides_a_detector_that_disagrees(mask_dir):
         expected = ref.step(center, truth_heading, int((1.0 + 0.1 * k) * S), fld)
         assert cmd.w == pytest.approx(expected.w), k  # steered by the true direction
     assert all(c.v > 0 for c in cmds) and h.operator.heading_overrides == 4
-    # Off: the confused heading is used as it is (turn on the spot).
-    h2 = make(mask_dir, motion_window_s=0.0)
+    # Off (and the outlier gate off): the confused heading is used as it is (turn on the
+    # spot).
+    h2 = make(mask_dir, motion_window_s=0.0, heading_gate_deg=0.0)
     h2.send(K.goal(ROBOT), goal("7", 40, 110))
     for k in range(7):
         [(_, last)] = h2.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0 + 2 * k),
                                                     -math.pi / 2 if k >= 6 else math.pi / 2))
     assert last.v == 0.0 and h2.operator.heading_overrides == 0
+
+
+def test_a_heading_far_from_the_prediction_is_an_outlier_until_it_persists(mask_dir):
+    """Driving straight at the goal, the detector flips (a front/back confusion of a far
+    robot) for four frames: the gate keeps the predicted heading and the robot drives on.
+    Flipped for heading_relock_frames in a row, the flip is taken as the heading: the
+    prediction was the wrong one."""
+    h = make(mask_dir, motion_window_s=0.0, heading_gate_deg=60.0, heading_relock_frames=5)
+    h.send(K.goal(ROBOT), goal("7", 40, 110))
+    cmds = []
+    for k in range(10):
+        seen = -math.pi / 2 if k in (3, 4, 5, 6) else math.pi / 2  # the robot faces +v
+        [(_, cmd)] = h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0 + 2 * k),
+                                                    seen))
+        cmds.append(cmd)
+    assert all(c.v > 0 for c in cmds)
+    assert h.operator.heading_outliers == 4 and h.operator.heading_relocks == 0
+    assert h.operator.target.heading_est == pytest.approx(math.pi / 2, abs=0.05)
+    # A heading 90 deg off for five frames in a row: taken on the fifth.
+    for k in range(10, 15):
+        h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 40.0), 0.0))
+    assert h.operator.heading_relocks == 1 and h.operator.target.heading_est == 0.0
+    # Outliers that disagree with each other do not re-lock: each starts a new count.
+    h3 = make(mask_dir, motion_window_s=0.0, heading_relock_frames=3)
+    h3.send(K.goal(ROBOT), goal("7", 40, 110))
+    h3.send(K.detection("7"), det("7", 1.0, (40.0, 20.0), math.pi / 2))
+    for k, wild in enumerate((-math.pi / 2, 0.0, -math.pi / 2, 0.0), start=1):
+        h3.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0), wild))
+    assert h3.operator.heading_relocks == 0 and h3.operator.heading_outliers == 4
+    for bad in ({"heading_gate_deg": -1.0}, {"heading_gate_deg": 200.0},
+                {"heading_relock_frames": 0}):
+        with pytest.raises(config.ConfigError, match=next(iter(bad))):
+            make(mask_dir, **bad)
 
 
 def test_stale_detection_is_ignored(mask_dir):

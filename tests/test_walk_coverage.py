@@ -205,3 +205,45 @@ def test_a_robot_that_does_not_move_while_driving_straight_turns_round():
     assert all(moving.command(True, (100.0, 150.0 - 0.5 * k), box)[1] == 0.0
                for k in range(60))
     assert moving.blocked_turns == 0
+
+
+def two_rooms_region() -> np.ndarray:
+    """Two rooms side by side, joined by a door 30 px wide in the wall between them."""
+    mask = np.zeros((200, 400), np.uint8)
+    mask[20:180, 20:190] = 1
+    mask[20:180, 210:380] = 1
+    mask[85:115, 190:210] = 1  # the door
+    return mask
+
+
+def segment_inside(mask: np.ndarray, a: tuple[float, float], b: tuple[float, float],
+                   slack_px: float) -> bool:
+    n = max(2, math.ceil(math.dist(a, b)))
+    for f in np.linspace(0.0, 1.0, n + 1):
+        if f * math.dist(a, b) <= slack_px:
+            continue
+        u, v = a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])
+        if not mask[round(v), round(u)]:
+            return False
+    return True
+
+
+def test_turns_aim_only_at_pixels_a_straight_drive_reaches():
+    # The left room walked a lot, the right one never: the aim goes through the door, to
+    # right-room pixels in sight of the centre, never at the wall beside the door.
+    from relay.detector.collect import AIM_START_SLACK_PX
+
+    mask = two_rooms_region()
+    walker = _Walker(mask, CollectSettings(), FPS, np.random.default_rng(0))
+    for k in range(400):  # visits in the left room only
+        walker.command(True, (40.0 + (k % 14) * 10.0, 30.0 + (k // 14) * 5.0))
+    centre = (150.0, 100.0)  # facing the door, 40 px from it
+    aims = [walker._aim_point(centre) for _ in range(200)]
+    assert all(a is not None and segment_inside(mask, centre, a, AIM_START_SLACK_PX)
+               for a in aims)
+    right = [a for a in aims if a[0] > 210]
+    assert len(right) > 100  # the unvisited room is where it aims, through the door
+    # From the left room's top right corner, by the wall, the door is at too steep an
+    # angle: no straight line reaches the right room, and it aims in the left one.
+    corner = (185.0, 30.0)
+    assert all(walker._aim_point(corner)[0] < 190 for _ in range(50))

@@ -358,6 +358,10 @@ BLOCKED_MIN_PX = 2.0  # ... or less than this (detection noise)
 GRACE_SLACK_PX = 3.0  # a centre this much further out after a turn is leaving, not noise
 SCALE_MIN_BOXES = 30  # detections before the box-size model weights cells by floor area
 SCALE_PIXEL_STEP = 4  # every 4th region pixel (each way) sums a cell's floor area
+AIM_CANDIDATES = 600  # region pixels an aimed turn tries for a line of sight (at most)
+AIM_STEP_PX = 1.0  # spacing of the line-of-sight test along a segment (px)
+AIM_START_SLACK_PX = 20.0  # the segment's first px may leave the region (the centre is at
+# its edge when it turns)
 
 
 class BoxScale:
@@ -415,7 +419,6 @@ class _Walker:
         self.box = (uu.min(), vv.min(), uu.max() + 1, vv.max() + 1) if len(uu) else None
         self.visits = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS), np.int64)
         self.cell_free = np.zeros_like(self.visits, bool)
-        self.cell_centre = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS, 2))
         self.sample_uv: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.sample_cell = np.zeros(0, np.int64)
         if self.box is not None:
@@ -424,11 +427,8 @@ class _Walker:
             n = np.bincount(cell, minlength=COVERAGE_CELLS ** 2)
             free = n > 0
             self.cell_free = free.reshape(COVERAGE_CELLS, COVERAGE_CELLS)
-            centre = self.cell_centre.reshape(-1, 2)
-            for axis, coord in enumerate((uu, vv)):  # mean pixel of each cell
-                sums = np.bincount(cell, weights=coord, minlength=COVERAGE_CELLS ** 2)
-                centre[free, axis] = sums[free] / n[free]
-            # A sample of the region's pixels and their cells, for the floor-area weights.
+            # A sample of the region's pixels and their cells: the pixels aimed turns aim
+            # at, and the floor-area weights.
             pick = (uu % SCALE_PIXEL_STEP == 0) & (vv % SCALE_PIXEL_STEP == 0)
             self.sample_uv = (uu[pick].astype(float), vv[pick].astype(float))
             self.sample_cell = cell[pick]
@@ -468,19 +468,60 @@ class _Walker:
             self.yaw_votes += 1 if (change > 0) == (angle > 0) else -1
 
     def _aimed_turn(self, center: tuple[float, float]) -> float | None:
-        """Robot turn (rad) towards the least visited part of the region, from the direction
-        the centre moved in lately; None when that direction, or how turns show in the
-        image, is not known yet."""
+        """Robot turn (rad) towards a pixel of the least visited part of the region that a
+        straight drive from ``center`` reaches (:meth:`_aim_point`), from the direction the
+        centre moved in lately; None when that direction, how turns show in the image, or
+        such a pixel is not known."""
         now = self._direction()
         if self.box is None or now is None or self.yaw_votes == 0 or not self.cell_free.any():
             return None
-        weight = np.where(self.cell_free, self._cell_area() / (1.0 + self.visits), 0.0)
-        k = int(self.rng.choice(weight.size, p=(weight / weight.sum()).ravel()))
-        tu, tv = self.cell_centre.reshape(-1, 2)[k]
-        want = math.atan2(tv - center[1], tu - center[0])
+        target = self._aim_point(center)
+        if target is None:
+            return None
+        want = math.atan2(target[1] - center[1], target[0] - center[0])
         delta = math.remainder(want - now, 2 * math.pi)
         sign = 1.0 if self.yaw_votes > 0 else -1.0  # image change = sign * robot angle
         return sign * delta + float(self.rng.uniform(-0.3, 0.3))  # noise: still random
+
+    def _aim_point(self, center: tuple[float, float]) -> tuple[float, float] | None:
+        """A region pixel in sight of ``center`` (the straight image segment to it stays in
+        the region: the robot centre's floor plane maps straight drives to straight image
+        lines), in a cell drawn by its weight (floor or image area over 1 + visits) among
+        the cells with such pixels. Aiming at a cell's mean pixel instead sends the robot
+        into the wall beside a doorway when the cell lies beyond it, and a part of the view
+        behind a narrow passage (a room seen through a door) is then never walked."""
+        uu, vv = self.sample_uv
+        if not len(uu):
+            return None
+        pick = (self.rng.choice(len(uu), AIM_CANDIDATES, replace=False)
+                if len(uu) > AIM_CANDIDATES else np.arange(len(uu)))
+        tu, tv = uu[pick], vv[pick]
+        seen = self._in_sight(center, tu, tv)
+        if not seen.any():
+            return None
+        cells = self.sample_cell[pick][seen]
+        area = self._cell_area()
+        area_of = area.ravel()[cells] if np.ndim(area) else np.ones(cells.size)
+        weight = area_of / (1.0 + self.visits.ravel()[cells])
+        # A cell's weight, shared among its pixels in sight: cells are drawn by weight.
+        share = weight / np.bincount(cells, minlength=self.visits.size)[cells]
+        k = int(self.rng.choice(cells.size, p=share / share.sum()))
+        return float(tu[seen][k]), float(tv[seen][k])
+
+    def _in_sight(self, c: tuple[float, float], tu: np.ndarray, tv: np.ndarray) -> np.ndarray:
+        """Per target pixel, whether the segment from ``c`` to it stays in the region."""
+        h, w = self.b.shape
+        length = np.hypot(tu - c[0], tv - c[1])
+        steps = max(2, math.ceil(float(length.max(initial=0.0)) / AIM_STEP_PX) + 1)
+        f = np.linspace(0.0, 1.0, steps)[None, :]
+        pu = np.rint(c[0] + f * (tu[:, None] - c[0])).astype(np.int64)
+        pv = np.rint(c[1] + f * (tv[:, None] - c[1])).astype(np.int64)
+        on = (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
+        inside = np.zeros(pu.shape, bool)
+        inside[on] = self.b[pv[on], pu[on]] > 0
+        # The first pixels: the centre itself may lie just outside the region at a turn.
+        near = f * length[:, None] <= AIM_START_SLACK_PX
+        return (inside | near).all(1)
 
     def _cell_area(self) -> np.ndarray | float:
         """Each cell's share of the region's floor area, relative (1 everywhere until the
