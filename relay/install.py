@@ -273,7 +273,8 @@ def position_settings(train: TrainSettings) -> dict[str, Any]:
 
 def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     positive = {"collect": (collect, ("n_spins", "spin_turns", "spin_rate", "walk_frames",
-                                      "walk_speed", "turn_rate", "chunk_frames")),
+                                      "walk_speed", "turn_rate", "chunk_frames",
+                                      "walk_starts")),
                 "train": (train, ("batch", "lr", "max_steps", "max_seconds", "eval_every",
                                   "patience", "patch"))}
     for flag, (obj, names) in positive.items():
@@ -526,7 +527,7 @@ class Installer:
         return summary
 
     def _walk_settings(self) -> dict[str, Any]:
-        keys = ("walk_frames", "walk_speed", "turn_rate", "boundary_margin_px",
+        keys = ("walk_frames", "walk_starts", "walk_speed", "turn_rate", "boundary_margin_px",
                 "boundary_margin_widths", "coverage_bias",
                 "coverage_by_floor", "settle_frames", "chunk_frames", "seed")
         return {k: getattr(self.collect, k) for k in keys}

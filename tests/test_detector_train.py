@@ -244,6 +244,26 @@ def test_walk_stays_in_boundary_and_labels_heading(world: World, tmp_path) -> No
     assert sum(len(c["stamp_ns"]) for c in load_kind(tmp_path, "walk")) == TINY.walk_frames
 
 
+def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) -> None:
+    """Two legs of 80 frames: the second starts where the installer sets the robot down
+    (the second of two spread places), not where the first ended, and no straight run, so
+    no heading label, spans the jump. A rerun after losing the second chunk walks that leg
+    again from the same place."""
+    s = dataclasses.replace(TINY, walk_starts=2)
+    out = collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
+    assert out["walk_starts"] == 2
+    places = spin_locations(world, CAM, 2, np.random.default_rng([s.seed, 14]))
+    first, second = load_kind(tmp_path, "walk")
+    start = np.array(world.pixel_of(CAM, *places[1], world.scenario.robot.base_height))
+    assert math.dist(second["det_center"][0], start) < 15.0
+    assert math.dist(second["det_center"][0], first["det_center"][-1]) > 30.0
+    assert not second["straight"][:s.settle_frames].any()
+    chunks(tmp_path, "walk")[1].unlink()
+    collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
+    redone = load_kind(tmp_path, "walk")[1]
+    assert math.dist(redone["det_center"][0], start) < 15.0
+
+
 def test_interrupted_spins_are_detected_redone_and_the_rest_reused(world: World, spin_dir,
                                                                    tmp_path) -> None:
     root = tmp_path / "cam7"

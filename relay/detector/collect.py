@@ -58,6 +58,11 @@ class CollectSettings:
     spin_rate: float = 1.5  # rad/s commanded (clipped by the robot's limit)
     n_negatives: int = 120  # frames without the robot
     walk_frames: int = 2400  # frames of random walk (4 min at 10 fps)
+    # The walk is this many legs of equal length, each from a place the (simulated)
+    # installer sets the robot down at, spread over the view as the spins are: one long
+    # walk from one place seldom crosses a doorway into the part of a view beyond it (a
+    # room seen through a door), and the orientation network fails where it never went.
+    walk_starts: int = 5
     walk_speed: float = 0.3  # m/s straight-line speed
     turn_rate: float = 1.5  # rad/s when turning at the boundary
     boundary_margin_px: int = 2  # drivable mask eroded by this much -> walk boundary
@@ -358,6 +363,7 @@ BLOCKED_MIN_PX = 2.0  # ... or less than this (detection noise)
 GRACE_SLACK_PX = 3.0  # a centre this much further out after a turn is leaving, not noise
 SCALE_MIN_BOXES = 30  # detections before the box-size model weights cells by floor area
 SCALE_PIXEL_STEP = 4  # every 4th region pixel (each way) sums a cell's floor area
+AIM_NOISE_RAD = 0.3  # aimed turns are off by up to this much at random: still a random walk
 AIM_CANDIDATES = 600  # region pixels an aimed turn tries for a line of sight (at most)
 AIM_STEP_PX = 1.0  # spacing of the line-of-sight test along a segment (px)
 AIM_START_SLACK_PX = 20.0  # the segment's first px may leave the region (the centre is at
@@ -481,7 +487,7 @@ class _Walker:
         want = math.atan2(target[1] - center[1], target[0] - center[0])
         delta = math.remainder(want - now, 2 * math.pi)
         sign = 1.0 if self.yaw_votes > 0 else -1.0  # image change = sign * robot angle
-        return sign * delta + float(self.rng.uniform(-0.3, 0.3))  # noise: still random
+        return sign * delta + float(self.rng.uniform(-AIM_NOISE_RAD, AIM_NOISE_RAD))
 
     def _aim_point(self, center: tuple[float, float]) -> tuple[float, float] | None:
         """A region pixel in sight of ``center`` (the straight image segment to it stays in
@@ -561,6 +567,14 @@ class _Walker:
             return False
         moved = math.dist(self.track[0], self.track[-1])
         return moved < max(BLOCKED_MIN_PX, BLOCKED_WIDTHS * width)
+
+    def restart(self) -> None:
+        """The robot was set down somewhere else: no turn, grace or straight run goes on
+        (its centre jumped); the visits and how turns show in the image are kept."""
+        self.turn_left = self.grace = self.straight_for = self.unseen = 0
+        self.grace_closest = math.inf
+        self.track.clear()
+        self.before_turn = None
 
     def _start_turn(self, angle: float) -> None:
         w = math.copysign(self.s.turn_rate, angle)
@@ -682,7 +696,10 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing whole chunks count
     towards ``walk_frames`` (a rerun continues where an interrupted one stopped, with a new
     walk; damaged chunks are removed and their frames collected again).
-    If the robot stays unseen for 10 s it is put back at ``start_xy`` (the installer).
+    The walk has ``s.walk_starts`` legs of equal length, each from one of as many places
+    spread over the view (:func:`spin_locations`), or from ``start_xy`` alone when given;
+    the walker keeps what it learnt (visits, how turns show) from one leg to the next.
+    If the robot stays unseen for 10 s it is put back where its leg started (the installer).
     """
     root = Path(root)
     done = valid_chunks(root, "walk", log)
@@ -693,9 +710,16 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     q = world.scenario.sensor.jpeg_quality
     if boundary is None:
         boundary = default_boundary(world, cam, s.boundary_margin_px)
-    if start_xy is None:
-        start_xy = tuple(spin_locations(world, cam, 1, rng)[0])
-    world.place_robot(start_xy[0], start_xy[1], float(rng.uniform(-math.pi, math.pi)))
+    # The places come from their own generator: the same whichever chunk a rerun starts at.
+    starts = ([tuple(start_xy)] if start_xy is not None else
+              [tuple(p) for p in spin_locations(world, cam, max(1, s.walk_starts),
+                                                np.random.default_rng([s.seed, 14]))])
+
+    def leg_of(frame: int) -> int:
+        return min(frame * len(starts) // max(s.walk_frames, 1), len(starts) - 1)
+
+    leg = leg_of(have)
+    world.place_robot(starts[leg][0], starts[leg][1], float(rng.uniform(-math.pi, math.pi)))
     walker = _Walker(boundary, s, fps, rng)
     frames: list[np.ndarray] = []
     chunk = WalkChunk()
@@ -716,8 +740,14 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
         frames.append(frame)
         chunk.add(world.time_ns, o.seen, o.center, o.bbox, v, w, straight)
         if walker.unseen > 10 * fps:
-            world.place_robot(start_xy[0], start_xy[1], float(rng.uniform(-math.pi, math.pi)))
+            world.place_robot(starts[leg][0], starts[leg][1],
+                              float(rng.uniform(-math.pi, math.pi)))
             walker.unseen, resets = 0, resets + 1
+        if leg_of(have + i + 1) != leg and i < n_new - 1:  # the next leg, from its place
+            leg = leg_of(have + i + 1)
+            world.place_robot(starts[leg][0], starts[leg][1],
+                              float(rng.uniform(-math.pi, math.pi)))
+            walker.restart()
         world.set_command(v, w)
         world.step(1.0 / fps)
         if len(chunk) >= s.chunk_frames or i == n_new - 1:
@@ -735,6 +765,7 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
                 progress("walk", have + i + 1, s.walk_frames)
     world.set_command(0.0, 0.0)
     return {"walk_frames": int(s.walk_frames), "walk_new": n_new, "walk_resets": resets,
+            "walk_starts": len(starts),
             "walk_s": round(time.perf_counter() - t0, 1),
             "walk_center_err_median_px": float(np.median(err)) if err else None,
             "walk_seen_share": round(len(err) / max(n_new, 1), 3),
