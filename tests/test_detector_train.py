@@ -15,6 +15,7 @@ import torch
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
 from relay.detector.collect import (
+    MIN_LEG_FRAMES,
     ChunkError,
     CollectSettings,
     chunks,
@@ -245,11 +246,12 @@ def test_walk_stays_in_boundary_and_labels_heading(world: World, tmp_path) -> No
 
 
 def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) -> None:
-    """Two legs of 80 frames: the second starts where the installer sets the robot down
+    """Two legs of 200 frames: the second starts where the installer sets the robot down
     (the second of two spread places), not where the first ended, and no straight run, so
     no heading label, spans the jump. A rerun after losing the second chunk walks that leg
     again from the same place."""
-    s = dataclasses.replace(TINY, walk_starts=2)
+    s = dataclasses.replace(TINY, walk_starts=2, walk_frames=2 * MIN_LEG_FRAMES,
+                            chunk_frames=MIN_LEG_FRAMES)
     out = collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
     assert out["walk_starts"] == 2
     places = spin_locations(world, CAM, 2, np.random.default_rng([s.seed, 14]))
@@ -258,6 +260,10 @@ def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) 
     assert math.dist(second["det_center"][0], start) < 15.0
     assert math.dist(second["det_center"][0], first["det_center"][-1]) > 30.0
     assert not second["straight"][:s.settle_frames].any()
+    # A walk too short for two legs of MIN_LEG_FRAMES is one.
+    short = collect_walk(world, CAM, tmp_path / "short", _TruthDetector(world),
+                         dataclasses.replace(s, walk_frames=2 * MIN_LEG_FRAMES - 1))
+    assert short["walk_starts"] == 1
     chunks(tmp_path, "walk")[1].unlink()
     collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
     redone = load_kind(tmp_path, "walk")[1]

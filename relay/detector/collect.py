@@ -62,7 +62,7 @@ class CollectSettings:
     # installer sets the robot down at, spread over the view as the spins are: one long
     # walk from one place seldom crosses a doorway into the part of a view beyond it (a
     # room seen through a door), and the orientation network fails where it never went.
-    walk_starts: int = 5
+    walk_starts: int = 5  # (fewer when a leg would be shorter than MIN_LEG_FRAMES)
     walk_speed: float = 0.3  # m/s straight-line speed
     turn_rate: float = 1.5  # rad/s when turning at the boundary
     boundary_margin_px: int = 2  # drivable mask eroded by this much -> walk boundary
@@ -363,6 +363,7 @@ BLOCKED_MIN_PX = 2.0  # ... or less than this (detection noise)
 GRACE_SLACK_PX = 3.0  # a centre this much further out after a turn is leaving, not noise
 SCALE_MIN_BOXES = 30  # detections before the box-size model weights cells by floor area
 SCALE_PIXEL_STEP = 4  # every 4th region pixel (each way) sums a cell's floor area
+MIN_LEG_FRAMES = 200  # a walk leg has room for a few straight runs and turns
 AIM_NOISE_RAD = 0.3  # aimed turns are off by up to this much at random: still a random walk
 AIM_CANDIDATES = 600  # region pixels an aimed turn tries for a line of sight (at most)
 AIM_STEP_PX = 1.0  # spacing of the line-of-sight test along a segment (px)
@@ -696,7 +697,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing whole chunks count
     towards ``walk_frames`` (a rerun continues where an interrupted one stopped, with a new
     walk; damaged chunks are removed and their frames collected again).
-    The walk has ``s.walk_starts`` legs of equal length, each from one of as many places
+    The walk has ``s.walk_starts`` legs of equal length (fewer when a leg would be shorter
+    than ``MIN_LEG_FRAMES``), each from one of as many places
     spread over the view (:func:`spin_locations`), or from ``start_xy`` alone when given;
     the walker keeps what it learnt (visits, how turns show) from one leg to the next.
     If the robot stays unseen for 10 s it is put back where its leg started (the installer).
@@ -711,8 +713,9 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     if boundary is None:
         boundary = default_boundary(world, cam, s.boundary_margin_px)
     # The places come from their own generator: the same whichever chunk a rerun starts at.
+    n_legs = max(1, min(s.walk_starts, s.walk_frames // MIN_LEG_FRAMES))
     starts = ([tuple(start_xy)] if start_xy is not None else
-              [tuple(p) for p in spin_locations(world, cam, max(1, s.walk_starts),
+              [tuple(p) for p in spin_locations(world, cam, n_legs,
                                                 np.random.default_rng([s.seed, 14]))])
 
     def leg_of(frame: int) -> int:
