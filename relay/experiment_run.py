@@ -838,8 +838,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+PASS_THROUGH_FLAGS = ("--detector-args", "--controller-args", "--planner-args")
+
+
+def join_pass_through(argv: list[str]) -> list[str]:
+    """``--detector-args --heading-track`` as ``--detector-args=--heading-track``: argparse
+    takes a value that starts with a dash and has no space for another option, and would
+    refuse the one-flag form the help shows."""
+    out: list[str] = []
+    it = iter(argv)
+    for arg in it:
+        value = next(it, None) if arg in PASS_THROUGH_FLAGS else None
+        out.append(arg if value is None else f"{arg}={value}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(join_pass_through(sys.argv[1:] if argv is None
+                                                       else list(argv)))
     s = Settings(scenario=args.scenario, dir=args.dir or Path("experiment") / Path(
         args.scenario).stem, cycles=args.cycles, seed=args.seed,
         cycle=tuple(args.cycle or ()), collect=args.collect, train=args.train,

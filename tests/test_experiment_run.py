@@ -19,8 +19,10 @@ from relay.experiment_run import (
     Stack,
     Watch,
     attach,
+    build_parser,
     default_cycle,
     graph_complete,
+    join_pass_through,
 )
 from relay.fakebus import FakeBus
 from relay.keys import Keys
@@ -248,6 +250,15 @@ def test_the_simulator_places_the_robot_for_the_scorer(two_rooms):
                 SimPlace(R, -50.0, 1.5, 0.0)):  # another robot, not finite, off the floor
         harness.send(key, bad)  # refused (counted as a handler error), nothing moves
         assert node.world.robot_pose() == pytest.approx(before)
+
+
+def test_pass_through_flags_take_a_single_dashed_flag():
+    args = build_parser().parse_args(join_pass_through(
+        ["--detector-args", "--heading-track", "--controller-args", "--braking-decel 0",
+         "--cycles", "2", "--planner-args=--early-handover-px 0"]))
+    assert (args.detector_args, args.controller_args, args.planner_args, args.cycles) == (
+        "--heading-track", "--braking-decel 0", "--early-handover-px 0", 2)
+    assert join_pass_through(["--planner-args"]) == ["--planner-args"]  # argparse says why
 
 
 def test_detector_shards_deal_every_camera_once():
