@@ -480,9 +480,9 @@ class _Walker:
         centre moved in lately; None when that direction, how turns show in the image, or
         such a pixel is not known."""
         now = self._direction()
-        if self.box is None or now is None or self.yaw_votes == 0 or not self.cell_free.any():
+        if now is None or self.yaw_votes == 0:
             return None
-        target = self._aim_point(center)
+        target = self._aim_point(center)  # None too for an empty region
         if target is None:
             return None
         want = math.atan2(target[1] - center[1], target[0] - center[0])
@@ -721,8 +721,11 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     def leg_of(frame: int) -> int:
         return min(frame * len(starts) // max(s.walk_frames, 1), len(starts) - 1)
 
+    def set_down(leg: int) -> None:  # the installer puts the robot at the leg's place
+        world.place_robot(starts[leg][0], starts[leg][1], float(rng.uniform(-math.pi, math.pi)))
+
     leg = leg_of(have)
-    world.place_robot(starts[leg][0], starts[leg][1], float(rng.uniform(-math.pi, math.pi)))
+    set_down(leg)
     walker = _Walker(boundary, s, fps, rng)
     frames: list[np.ndarray] = []
     chunk = WalkChunk()
@@ -743,13 +746,11 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
         frames.append(frame)
         chunk.add(world.time_ns, o.seen, o.center, o.bbox, v, w, straight)
         if walker.unseen > 10 * fps:
-            world.place_robot(starts[leg][0], starts[leg][1],
-                              float(rng.uniform(-math.pi, math.pi)))
+            set_down(leg)
             walker.unseen, resets = 0, resets + 1
         if leg_of(have + i + 1) != leg and i < n_new - 1:  # the next leg, from its place
             leg = leg_of(have + i + 1)
-            world.place_robot(starts[leg][0], starts[leg][1],
-                              float(rng.uniform(-math.pi, math.pi)))
+            set_down(leg)
             walker.restart()
         world.set_command(v, w)
         world.step(1.0 / fps)
