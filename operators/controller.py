@@ -79,12 +79,13 @@ from relay.drivable import (
     erode_for_robot,
     load_mask,
 )
-from relay.field import Field, FieldError, clearance_map, make_field
+from relay.field import Field, FieldError, GeodesicSettings, clearance_map, make_field
 from relay.keys import check_name
 from relay.messages import CameraInfo, CmdVel, Detection, Goal, Plan, Status
 
 log = logging.getLogger("relay.controller")
 _CTRL = ControllerSettings()
+_GEODESIC = GeodesicSettings()
 FIELD_KINDS = ("geodesic", "potential")
 MASK_SOURCES = ("auto", "dir", "query")
 MOTION_MIN_SPEED_SHARE = 0.3  # commands this share of the cruise speed count as driving
@@ -106,6 +107,10 @@ class ControllerOperatorSettings:
     query_timeout_s: float = setting(2.0, "wait this long for a camera-info reply (s)")
     field: str = setting("geodesic", "navigation field: geodesic (no local minima) or "
                                      "potential (the paper's)")
+    clearance_weight_px: float = setting(
+        _GEODESIC.clearance_weight_px, "geodesic field: extra travel cost near obstacles, "
+                                       "k in cost = 1 + k*max(0, 1/clearance - 1/cutoff) "
+                                       "(px; 0 = shortest paths, larger = wider berth)")
     lost_timeout_s: float = setting(
         1.0, "fail as lost after this much message time (s, detection stamps) without a "
              "seen detection from the camera in control")
@@ -232,6 +237,7 @@ class ControllerOperatorSettings:
                 0 <= self.robot_margin_extra_px <= 50):
             raise ValueError(f"robot_margin_extra_px must be in [0, 50] px, got "
                              f"{self.robot_margin_extra_px}")
+        self.field_settings()  # validates clearance_weight_px
         if not 0 <= self.field_cache <= 256:
             raise ValueError(f"field_cache must be in [0, 256], got {self.field_cache}")
         if not (math.isfinite(self.aim_clearance_px) and self.aim_clearance_px >= 0):
@@ -283,6 +289,12 @@ class ControllerOperatorSettings:
             robot_diameter_m=self.robot_diameter_m,
             braking_decel=self.braking_decel, latency_s=self.latency_s,
             rejoin_px=self.rejoin_px)
+
+    def field_settings(self) -> GeodesicSettings | None:
+        """The geodesic field's settings (None for the potential field: its defaults)."""
+        if self.field != "geodesic":
+            return None
+        return GeodesicSettings(clearance_weight_px=self.clearance_weight_px)
 
 
 @dataclass
@@ -348,6 +360,7 @@ class Controller:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self.clock = clock
+        self._field_settings = settings.field_settings()
         self.cams: dict[str, CameraState] = {}
         self.target: Target | None = None
         self.seq = 0
@@ -475,7 +488,8 @@ class Controller:
         fld = state.fields.pop(key, None)
         if fld is None:
             assert state.mask is not None
-            fld = make_field(self.settings.field, self._planning_mask(state, u, v), (u, v))
+            fld = make_field(self.settings.field, self._planning_mask(state, u, v), (u, v),
+                             self._field_settings)
         if self.settings.field_cache > 0:
             state.fields[key] = fld  # newest last
             while len(state.fields) > self.settings.field_cache:

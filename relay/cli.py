@@ -169,6 +169,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 #: load (a loaded machine gets fewer steps per CPU second); the seconds are a backstop.
 DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "150",
                    "--train", "max_steps=300", "--train", "orientation_steps=1200",
+                   "--train", "refiner_steps=900",
                    "--train", "max_seconds=120")
 
 

@@ -290,9 +290,10 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if train.threads < 0:
         raise InstallError(f"--train threads: must be >= 0 (0 = every core), got "
                            f"{train.threads}")
-    if train.orientation_steps < 0:
-        raise InstallError(f"--train orientation_steps: must be >= 0 (0 = max_steps), got "
-                           f"{train.orientation_steps}")
+    for name in ("orientation_steps", "refiner_steps"):
+        if getattr(train, name) < 0:
+            raise InstallError(f"--train {name}: must be >= 0 (0 = max_steps), got "
+                               f"{getattr(train, name)}")
     if not 0 <= train.val_fraction < 1 or not 0 <= train.neg_share < 1:
         raise InstallError("--train val_fraction and neg_share: must be in [0, 1)")
 
@@ -648,7 +649,7 @@ class Installer:
         self.bar("position", 0, self.train.max_steps)  # the bar's clock starts here
         metrics = train_position(model, pdata, self.train, self.bar)
         self.bar.end()
-        self.bar("refiner", 0, self.train.max_steps)
+        self.bar("refiner", 0, self.train.refiner_steps or self.train.max_steps)
         metrics.update(train_refiner(model, pdata, self.train, self.bar))
         self.bar.end()
         summary = {"camera": data.cam, "stages": STAGES_POSITION, "frames": len(pdata.frames),

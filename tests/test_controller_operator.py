@@ -635,6 +635,23 @@ def test_an_estimate_that_does_not_follow_the_commanded_turn_is_steered_past(mas
     assert math.dist((u, v), (40, 100)) < 5
 
 
+def test_clearance_weight_reaches_the_field_and_is_checked(mask_dir):
+    """--clearance-weight-px sets the geodesic field's extra cost near obstacles: 0 gives
+    shortest paths (the value at a pixel is its straight distance where the way is free),
+    the default a costlier way along the wall; a negative weight is refused."""
+    values = {}
+    for k in (0.0, 6.0):
+        h = make(mask_dir, clearance_weight_px=k)
+        h.send(K.goal(ROBOT), goal("7", 60.0, 10.0))
+        fld = h.operator.target.field
+        assert fld.settings.clearance_weight_px == k
+        values[k] = fld.value(8.0, 100.0)  # 4 px from the left wall, all the way up
+    assert values[0.0] == pytest.approx(math.dist((8.0, 100.0), (60.0, 10.0)), rel=0.03)
+    assert values[6.0] > 1.05 * values[0.0]
+    with pytest.raises(ValueError, match="clearance_weight_px"):
+        ControllerOperatorSettings(robot=ROBOT, clearance_weight_px=-1.0)
+
+
 def test_probe_settings_are_checked():
     with pytest.raises(ValueError, match="probe_speed"):
         ControllerOperatorSettings(robot=ROBOT, probe_speed=0.5)

@@ -51,6 +51,7 @@ from relay.detector.train import (
     size_by_row,
     train_orientation,
     train_position,
+    train_refiner,
     train_with_spin_headings,
 )
 
@@ -115,6 +116,31 @@ def test_short_position_training_beats_untrained(spin_dir) -> None:
     after = np.median(_centre_errors(model.eval(), data, val))
     assert metrics["position_steps"] >= 50
     assert after < 10.0 and after < 0.2 * before, (before, after)
+
+
+def test_refiner_steps_set_the_refiners_budget_alone(spin_dir) -> None:
+    """refiner_steps budgets the refiner whatever max_steps says (0: max_steps); it is a
+    position-step setting (the refiner is trained in that step), and a negative value is
+    refused."""
+    from relay.install import InstallError, check_settings, position_settings
+
+    data = position_data(spin_dir, 0.2)
+    calls: list[tuple[int, int]] = []
+    s = TrainSettings(max_steps=2, refiner_steps=3, batch=4, eval_every=1, patience=10,
+                      max_seconds=40)
+    torch.manual_seed(0)
+    model = DetectorModel(DetectorConfig())
+    model.set_background(background_image(spin_dir))
+    out = train_refiner(model, data, s, cb=lambda _n, step, total, _i: calls.append(
+        (step, total)))
+    assert out["refiner_steps"] == 3
+    assert calls and all(total == 3 for _, total in calls)
+    out = train_refiner(model, data, dataclasses.replace(s, refiner_steps=0),
+                        cb=lambda *_: None)
+    assert out["refiner_steps"] == 2
+    assert position_settings(s) != position_settings(dataclasses.replace(s, refiner_steps=0))
+    with pytest.raises(InstallError, match="refiner_steps"):
+        check_settings(CollectSettings(), dataclasses.replace(s, refiner_steps=-1))
 
 
 def _synthetic_orient(n: int, rng: np.random.Generator) -> OrientData:

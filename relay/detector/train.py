@@ -86,6 +86,10 @@ class TrainSettings:
     # Steps of the orientation estimator (its spin stage: half as many); 0 = max_steps. Its
     # steps are the cheapest (small crops), and heading needs more of them than position.
     orientation_steps: int = 0
+    # Steps of the refiner; 0 = max_steps. Its 64x64 crops make its steps cheap (about half
+    # a position step), and the centre's precision comes from it: a short position budget
+    # need not cut it short too.
+    refiner_steps: int = 0
     max_seconds: float = 40.0  # s of CPU time of this process per model (see _Loop)
     eval_every: int = 100  # steps
     patience: int = 4  # evaluations without improvement before stopping
@@ -748,7 +752,10 @@ def _refiner_loss(out: torch.Tensor, tgt: torch.Tensor, obj: torch.Tensor) -> to
 def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
                   cb: Callback | None = None) -> dict[str, float]:
     """Train model.refiner on crops from spin and negative frames (masked by the model's
-    background when the config says so: set it first)."""
+    background when the config says so: set it first), for ``s.refiner_steps`` steps
+    (``s.max_steps`` when 0)."""
+    if s.refiner_steps:
+        s = dataclasses.replace(s, max_steps=s.refiner_steps, refiner_steps=0)
     cfg = model.cfg
     bg = model.known_background()
     if cfg.refine_mask and bg is None:
