@@ -649,7 +649,7 @@ class Installer:
         self.bar("position", 0, self.train.max_steps)  # the bar's clock starts here
         metrics = train_position(model, pdata, self.train, self.bar)
         self.bar.end()
-        self.bar("refiner", 0, self.train.refiner_steps or self.train.max_steps)
+        self.bar("refiner", 0, self.train.steps_of("refiner"))
         metrics.update(train_refiner(model, pdata, self.train, self.bar))
         self.bar.end()
         summary = {"camera": data.cam, "stages": STAGES_POSITION, "frames": len(pdata.frames),
@@ -685,7 +685,7 @@ class Installer:
         try:
             odata = orient_data(data.root, self.train.val_fraction,
                                 ck.model.known_background())
-            steps = self.train.orientation_steps or self.train.max_steps
+            steps = self.train.steps_of("orientation")
             self.bar("orientation", 0, steps)
             metrics = {**ck.metrics, **train_orientation(ck.model, odata, self.train,
                                                          self.bar)}

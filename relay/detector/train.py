@@ -106,6 +106,11 @@ class TrainSettings:
     orient_squash: float = 0.0
     orient_blur: float = 1.0
 
+    def steps_of(self, net: str) -> int:
+        """The step budget of ``net`` ("refiner" or "orientation"): its own
+        ``<net>_steps`` where set (not 0), else ``max_steps``."""
+        return getattr(self, f"{net}_steps") or self.max_steps
+
 
 def torch_threads(threads: int, share: int = 1) -> int:
     """The torch threads for ``threads`` (0: every core, divided among ``share`` installs
@@ -754,8 +759,7 @@ def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
     """Train model.refiner on crops from spin and negative frames (masked by the model's
     background when the config says so: set it first), for ``s.refiner_steps`` steps
     (``s.max_steps`` when 0)."""
-    if s.refiner_steps:
-        s = dataclasses.replace(s, max_steps=s.refiner_steps, refiner_steps=0)
+    s = dataclasses.replace(s, max_steps=s.steps_of("refiner"), refiner_steps=0)
     cfg = model.cfg
     bg = model.known_background()
     if cfg.refine_mask and bg is None:
@@ -905,8 +909,7 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
     goes on from the estimator's current weights (the second stage, with spin labels).
     Each run takes ``s.orientation_steps`` steps (``s.max_steps`` when 0).
     """
-    if s.orientation_steps:
-        s = dataclasses.replace(s, max_steps=s.orientation_steps, orientation_steps=0)
+    s = dataclasses.replace(s, max_steps=s.steps_of("orientation"), orientation_steps=0)
     cfg = model.cfg
     tr = np.nonzero(~data.val)[0]
     val = np.nonzero(data.val)[0]
@@ -962,7 +965,7 @@ def train_with_spin_headings(model: DetectorModel, root: Path, walk: OrientData,
     info: dict[str, float] = {"spin_heading_frames": n_spin}
     if n_spin <= 0:
         return info
-    half = dataclasses.replace(s, max_steps=max((s.orientation_steps or s.max_steps) // 2, 1),
+    half = dataclasses.replace(s, max_steps=max(s.steps_of("orientation") // 2, 1),
                                orientation_steps=0, max_seconds=s.max_seconds / 2)
     out = train_orientation(model, data, half, cb, restart=False)
     info.update({k.replace("orientation_", "orientation_spins_"): v for k, v in out.items()})
