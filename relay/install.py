@@ -281,9 +281,10 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
         for name in names:
             if not getattr(obj, name) > 0:
                 raise InstallError(f"--{flag} {name}: must be > 0, got {getattr(obj, name)}")
-    if collect.n_negatives < 0 or collect.boundary_margin_px < 0 or collect.settle_frames < 0:
-        raise InstallError("--collect n_negatives, boundary_margin_px, settle_frames: "
-                           "must be >= 0")
+    if min(collect.n_negatives, collect.boundary_margin_px, collect.settle_frames,
+           collect.walk_extra_legs) < 0:
+        raise InstallError("--collect n_negatives, boundary_margin_px, settle_frames, "
+                           "walk_extra_legs: must be >= 0")
     if not 0 <= collect.boundary_margin_widths < 5:  # NaN fails too
         raise InstallError(f"--collect boundary_margin_widths: must be in [0, 5) robot "
                            f"widths, got {collect.boundary_margin_widths}")
@@ -528,8 +529,8 @@ class Installer:
         return summary
 
     def _walk_settings(self) -> dict[str, Any]:
-        keys = ("walk_frames", "walk_starts", "walk_speed", "turn_rate", "boundary_margin_px",
-                "boundary_margin_widths", "coverage_bias",
+        keys = ("walk_frames", "walk_starts", "walk_extra_legs", "walk_speed", "turn_rate",
+                "boundary_margin_px", "boundary_margin_widths", "coverage_bias",
                 "coverage_by_floor", "settle_frames", "chunk_frames", "seed")
         return {k: getattr(self.collect, k) for k in keys}
 

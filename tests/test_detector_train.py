@@ -22,8 +22,10 @@ from relay.detector.collect import (
     collect_negatives,
     collect_spins,
     collect_walk,
+    label_area_per_place,
     load_kind,
     pack_jpegs,
+    place_pixels,
     save_chunk,
     spin_locations,
 )
@@ -294,6 +296,49 @@ def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) 
     collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
     redone = load_kind(tmp_path, "walk")[1]
     assert math.dist(redone["det_center"][0], start) < 15.0
+
+
+def test_label_area_counts_straight_frames_by_the_nearest_place() -> None:
+    """Each straight frame's box area counts for the place nearest its centre, distances in
+    the robot's size at the place; turning and unseen frames count nowhere."""
+    places = np.array([[100.0, 300.0], [300.0, 50.0]])
+    size = np.array([40.0, 10.0])
+    boxes = np.array([[90, 290, 110, 310],     # at place 0: 400 px^2
+                      [215, 155, 225, 165],    # 184 px (4.6 sizes) from place 0, 136 px
+                      #                          (13.6 sizes) from the small place 1: place 0
+                      [295, 45, 305, 55],      # at place 1: 100 px^2
+                      [95, 295, 105, 305],     # turning: not a label
+                      [np.nan] * 4], float)    # not seen
+    straight = np.array([True, True, True, False, True])
+    area = label_area_per_place(boxes, straight, places, size)
+    np.testing.assert_allclose(area, [400.0 + 100.0, 100.0])
+    np.testing.assert_allclose(label_area_per_place(boxes[:0], straight[:0], places, size),
+                               [0.0, 0.0])
+
+
+def test_extra_walk_legs_go_where_the_labels_are_fewest(world: World, tmp_path) -> None:
+    """Two spread legs, then an extra one from the place with the least labelled box area
+    in the first two; a rerun that lost the extra leg's chunk walks it from the same place."""
+    s = dataclasses.replace(TINY, walk_starts=2, walk_extra_legs=1,
+                            walk_frames=3 * MIN_LEG_FRAMES, chunk_frames=MIN_LEG_FRAMES)
+    out = collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
+    places = spin_locations(world, CAM, 2, np.random.default_rng([s.seed, 14]))
+    uv, size = place_pixels(world, CAM, places)
+    first, second, extra = load_kind(tmp_path, "walk")
+    area = label_area_per_place(np.concatenate([first["det_box"], second["det_box"]]),
+                                np.concatenate([first["straight"], second["straight"]]),
+                                uv, size)
+    want = int(np.argmin(area))
+    assert out["walk_legs"] == 3 and out["walk_leg_places"] == [0, 1, want]
+    assert math.dist(extra["det_center"][0], uv[want]) < 15.0
+    chunks(tmp_path, "walk")[2].unlink()
+    again = collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
+    assert again["walk_new"] == MIN_LEG_FRAMES and again["walk_leg_places"] == [0, 1, want]
+    assert math.dist(load_kind(tmp_path, "walk")[2]["det_center"][0], uv[want]) < 15.0
+    # No room for more legs of MIN_LEG_FRAMES: no extra leg.
+    short = collect_walk(world, CAM, tmp_path / "short", _TruthDetector(world),
+                         dataclasses.replace(s, walk_frames=3 * MIN_LEG_FRAMES - 1))
+    assert short["walk_legs"] == 2
 
 
 def test_interrupted_spins_are_detected_redone_and_the_rest_reused(world: World, spin_dir,

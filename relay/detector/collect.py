@@ -57,12 +57,17 @@ class CollectSettings:
     spin_turns: float = 3.0  # full turns per spin
     spin_rate: float = 1.5  # rad/s commanded (clipped by the robot's limit)
     n_negatives: int = 120  # frames without the robot
-    walk_frames: int = 2400  # frames of random walk (4 min at 10 fps)
+    walk_frames: int = 2800  # frames of random walk (4 min 40 s at 10 fps)
     # The walk is this many legs of equal length, each from a place the (simulated)
     # installer sets the robot down at, spread over the view as the spins are: one long
     # walk from one place seldom crosses a doorway into the part of a view beyond it (a
     # room seen through a door), and the orientation network fails where it never went.
     walk_starts: int = 5  # (fewer when a leg would be shorter than MIN_LEG_FRAMES)
+    # ... then this many more legs of that length, each from the place whose part of the
+    # view has the least heading-label box area (straight frames x box size) so far: a
+    # room seen through a door is walked from one place only, the robot is small there,
+    # and one leg left the orientation network too little to learn its heading from.
+    walk_extra_legs: int = 2
     walk_speed: float = 0.3  # m/s straight-line speed
     turn_rate: float = 1.5  # rad/s when turning at the boundary
     boundary_margin_px: int = 2  # drivable mask eroded by this much -> walk boundary
@@ -203,12 +208,7 @@ def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np
     pts = world.viewable_positions(cam, margin_px=8.0)
     if len(pts) < n:
         raise RuntimeError(f"camera {cam}: only {len(pts)} viewable floor points")
-    robot = world.scenario.robot
-    uv = np.array([world.pixel_of(cam, x, y, robot.base_height, occluded_ok=True)
-                   for x, y in pts], float)
-    top = np.array([world.pixel_of(cam, x, y, robot.mast_height, occluded_ok=True)
-                    for x, y in pts], float)
-    size = np.maximum(np.linalg.norm(uv - top, axis=1), 1.0)
+    uv, size = place_pixels(world, cam, pts)
     # Drop the most extreme 3 % so the spin stays fully in view with actuation drift.
     keep = np.linalg.norm(uv - np.median(uv, 0), axis=1)
     keep = keep <= np.quantile(keep, 0.97)
@@ -225,6 +225,36 @@ def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np
         chosen.append(k)
         d = np.minimum(d, dist(k))
     return pts[chosen]
+
+
+def place_pixels(world: Any, cam: str, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (n, 2) of the robot's base centre at floor points (n, 2) and the robot's
+    image size there (px, base to mast top, at least 1): where the installer sets it down."""
+    robot = world.scenario.robot
+    uv = np.array([world.pixel_of(cam, x, y, robot.base_height, occluded_ok=True)
+                   for x, y in pts], float).reshape(-1, 2)
+    top = np.array([world.pixel_of(cam, x, y, robot.mast_height, occluded_ok=True)
+                    for x, y in pts], float).reshape(-1, 2)
+    return uv, np.maximum(np.linalg.norm(uv - top, axis=1), 1.0)
+
+
+def label_area_per_place(boxes: np.ndarray, straight: np.ndarray, place_uv: np.ndarray,
+                         place_size: np.ndarray) -> np.ndarray:
+    """Box area (px^2) summed over the straight-driving frames (the heading labels' input)
+    nearest each place: a frame counts for the place nearest its detected box centre,
+    distances in the robot's image size at the place. Area, not frames: the orientation
+    network sees a far robot in few pixels, and needs more such frames to learn its heading
+    (a room seen through a door, walked from one place, failed with as many labels there
+    as a near place has)."""
+    boxes = np.asarray(boxes, float).reshape(-1, 4)
+    ok = np.asarray(straight, bool) & np.isfinite(boxes).all(axis=1)
+    b = boxes[ok]
+    if not len(b) or not len(place_uv):
+        return np.zeros(len(place_uv))
+    centre = (b[:, :2] + b[:, 2:]) / 2
+    d = np.linalg.norm(centre[:, None, :] - place_uv[None], axis=2) / place_size[None]
+    area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    return np.bincount(d.argmin(axis=1), weights=area, minlength=len(place_uv))
 
 
 def commanded_yaw(t: np.ndarray, rate: float, accel: float) -> np.ndarray:
@@ -697,11 +727,13 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing whole chunks count
     towards ``walk_frames`` (a rerun continues where an interrupted one stopped, with a new
     walk; damaged chunks are removed and their frames collected again).
-    The walk has ``s.walk_starts`` legs of equal length (fewer when a leg would be shorter
-    than ``MIN_LEG_FRAMES``), each from one of as many places
-    spread over the view (:func:`spin_locations`), or from ``start_xy`` alone when given;
-    the walker keeps what it learnt (visits, how turns show) from one leg to the next.
-    If the robot stays unseen for 10 s it is put back where its leg started (the installer).
+    The walk has ``s.walk_starts`` legs (fewer when a leg would be shorter than
+    ``MIN_LEG_FRAMES``), each from one of as many places spread over the view
+    (:func:`spin_locations`), then ``s.walk_extra_legs`` more of the same length, each from
+    the place with the least labelled box area so far (:func:`label_area_per_place`, on
+    the detections); or one leg from ``start_xy`` alone when given. The walker keeps what it
+    learnt (visits, how turns show) from one leg to the next. If the robot stays unseen for
+    10 s it is put back where its leg started (the installer).
     """
     root = Path(root)
     done = valid_chunks(root, "walk", log)
@@ -713,16 +745,39 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     if boundary is None:
         boundary = default_boundary(world, cam, s.boundary_margin_px)
     # The places come from their own generator: the same whichever chunk a rerun starts at.
-    n_legs = max(1, min(s.walk_starts, s.walk_frames // MIN_LEG_FRAMES))
-    starts = ([tuple(start_xy)] if start_xy is not None else
-              [tuple(p) for p in spin_locations(world, cam, n_legs,
-                                                np.random.default_rng([s.seed, 14]))])
+    n_spread = max(1, min(s.walk_starts, s.walk_frames // MIN_LEG_FRAMES))
+    n_legs = n_spread + max(0, min(s.walk_extra_legs, s.walk_frames // MIN_LEG_FRAMES - n_spread))
+    if start_xy is not None:
+        places, n_legs = np.array([start_xy], float), 1
+    else:
+        places = spin_locations(world, cam, n_spread, np.random.default_rng([s.seed, 14]))
+    place_uv, place_size = place_pixels(world, cam, places)
+    # What the walk saw so far, frame by frame (the chunks on disk, then this run's): the
+    # extra legs' places are chosen from it, the same again when a rerun resumes.
+    history = [(c["det_box"], c["straight"]) for c in (read_chunk(p, "walk") for p in done)]
+    boxes = [np.asarray(h[0], float).reshape(-1, 4) for h in history]
+    straights = [np.asarray(h[1], bool) for h in history]
+    leg_places: list[int] = []
 
     def leg_of(frame: int) -> int:
-        return min(frame * len(starts) // max(s.walk_frames, 1), len(starts) - 1)
+        return min(frame * n_legs // max(s.walk_frames, 1), n_legs - 1)
+
+    def place_of(leg: int) -> int:
+        while len(leg_places) <= leg:
+            j = len(leg_places)
+            if j < n_spread:
+                leg_places.append(j)
+                continue
+            first = -(-j * max(s.walk_frames, 1) // n_legs)  # the leg's first frame
+            b = np.concatenate(boxes or [np.zeros((0, 4))])[:first]
+            st = np.concatenate(straights or [np.zeros(0, bool)])[:first]
+            area = label_area_per_place(b, st, place_uv, place_size)
+            leg_places.append(int(np.argmin(area)))
+        return leg_places[leg]
 
     def set_down(leg: int) -> None:  # the installer puts the robot at the leg's place
-        world.place_robot(starts[leg][0], starts[leg][1], float(rng.uniform(-math.pi, math.pi)))
+        x, y = places[place_of(leg)]
+        world.place_robot(float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
 
     leg = leg_of(have)
     set_down(leg)
@@ -745,6 +800,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
         missed += (not o.seen) and t.visible_fraction >= 0.99
         frames.append(frame)
         chunk.add(world.time_ns, o.seen, o.center, o.bbox, v, w, straight)
+        boxes.append(np.array([o.bbox if o.seen else (np.nan,) * 4], float))
+        straights.append(np.array([straight]))
         if walker.unseen > 10 * fps:
             set_down(leg)
             walker.unseen, resets = 0, resets + 1
@@ -769,7 +826,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
                 progress("walk", have + i + 1, s.walk_frames)
     world.set_command(0.0, 0.0)
     return {"walk_frames": int(s.walk_frames), "walk_new": n_new, "walk_resets": resets,
-            "walk_starts": len(starts),
+            "walk_starts": len(places), "walk_legs": n_legs,
+            "walk_leg_places": [place_of(j) for j in range(n_legs)],
             "walk_s": round(time.perf_counter() - t0, 1),
             "walk_center_err_median_px": float(np.median(err)) if err else None,
             "walk_seen_share": round(len(err) / max(n_new, 1), 3),
