@@ -248,7 +248,7 @@ def apply_overrides(base: T, items: list[str], flag: str) -> T:
 
 #: Training settings only the orientation step uses: a change to one retrains the orientation
 #: estimator, not the position detector.
-ORIENTATION_ONLY = ("orientation_steps",)
+ORIENTATION_ONLY = ("orientation_steps", "orient_ema")
 
 
 #: Settings of how a step runs, not of what it makes: a change to one redoes nothing.
@@ -288,6 +288,9 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if not 0 <= collect.boundary_margin_widths < 5:  # NaN fails too
         raise InstallError(f"--collect boundary_margin_widths: must be in [0, 5) robot "
                            f"widths, got {collect.boundary_margin_widths}")
+    if not 0 <= train.orient_ema < 1:  # NaN fails too
+        raise InstallError(f"--train orient_ema: must be in [0, 1) (0 = off), got "
+                           f"{train.orient_ema}")
     if train.threads < 0:
         raise InstallError(f"--train threads: must be >= 0 (0 = every core), got "
                            f"{train.threads}")

@@ -145,6 +145,47 @@ def test_refiner_steps_set_the_refiners_budget_alone(spin_dir) -> None:
         check_settings(CollectSettings(), dataclasses.replace(s, refiner_steps=-1))
 
 
+def test_weight_average_is_what_the_loop_evaluates_and_keeps() -> None:
+    """With ``ema`` the loop evaluates and keeps the moving average of the weights (with its
+    warm-up), not the last trained weights, and trains on from the trained ones; orient_ema
+    is an orientation-only setting, refused outside [0, 1)."""
+    from relay.detector.train import _Loop
+    from relay.install import InstallError, check_settings, position_settings
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    s = TrainSettings(max_steps=4, eval_every=2, patience=10, lr=0.1, warmup_steps=1,
+                      max_seconds=40)
+    seen: list[float] = []
+    trained: list[float] = []
+
+    def step_fn(_step: int) -> torch.Tensor:  # the loss pulls the weight up, step by step
+        trained.append(float(net.weight.detach()))
+        return -net.weight.sum()
+
+    def eval_fn() -> dict[str, float]:
+        seen.append(float(net.weight.detach()))
+        return {"score": -seen[-1]}  # the larger the weight, the better
+
+    _Loop("t", net.parameters(), s, lambda *_: None, ema=0.5).run(net, step_fn, eval_fn,
+                                                                  "score")
+    # step_fn reads the weight before each step: trained[k] is the weight after k steps.
+    # The average starts at the initial weight 0; decays 1/10, 2/11 (warm-up) after steps
+    # 1 and 2, when the first evaluation sees it.
+    d1, d2 = 1 / 10, 2 / 11
+    assert seen[0] == pytest.approx(d2 * (d1 * 0.0 + (1 - d1) * trained[1])
+                                    + (1 - d2) * trained[2], rel=1e-5)
+    assert len(seen) == 2 and seen[0] < trained[2]  # the average lags the weights
+    assert float(net.weight.detach()) == pytest.approx(seen[-1])  # the best evaluated
+    t = TrainSettings()
+    assert position_settings(t) == position_settings(dataclasses.replace(t, orient_ema=0.0))
+    for bad in (1.0, -0.1, math.nan):
+        with pytest.raises(InstallError, match="orient_ema"):
+            check_settings(CollectSettings(), dataclasses.replace(t, orient_ema=bad))
+
+
 def _synthetic_orient(n: int, rng: np.random.Generator) -> OrientData:
     """Grey frames with a white disc and an orange arrow pointing along the heading."""
     frames, boxes, heading = [], [], []

@@ -57,7 +57,7 @@ class CollectSettings:
     spin_turns: float = 3.0  # full turns per spin
     spin_rate: float = 1.5  # rad/s commanded (clipped by the robot's limit)
     n_negatives: int = 120  # frames without the robot
-    walk_frames: int = 2800  # frames of random walk (4 min 40 s at 10 fps)
+    walk_frames: int = 3360  # frames of random walk (5 min 36 s at 10 fps): 7 legs of 480
     # The walk is this many legs of equal length, each from a place the (simulated)
     # installer sets the robot down at, spread over the view as the spins are: one long
     # walk from one place seldom crosses a doorway into the part of a view beyond it (a

@@ -105,6 +105,11 @@ class TrainSettings:
     # size (far robots are a few dozen px, upsampled into the crop). 0 / 1: off.
     orient_squash: float = 0.0
     orient_blur: float = 1.0
+    # The orientation estimator is evaluated, kept and saved as the exponential moving
+    # average of its weights with this decay per step (0 = the weights as trained): its
+    # held-out error swings by several degrees from one evaluation to the next, and which
+    # swing the best evaluation caught made one install's heading p95 12 deg, another's 38.
+    orient_ema: float = 0.99
 
     def steps_of(self, net: str) -> int:
         """The step budget of ``net`` ("refiner" or "orientation"): its own
@@ -523,9 +528,11 @@ class _Loop:
     idle machine with one thread the two are the same.
     """
 
-    def __init__(self, name: str, params: Any, s: TrainSettings, cb: Callback | None):
+    def __init__(self, name: str, params: Any, s: TrainSettings, cb: Callback | None,
+                 ema: float = 0.0):
         self.name, self.s, self.cb = name, s, cb or print_progress
         self.opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay)
+        self.ema = ema  # decay of the weight average evaluated and kept (0: none)
         self.t0 = time.perf_counter()
         self.cpu0 = time.process_time()
 
@@ -535,6 +542,7 @@ class _Loop:
         best, best_state, bad, info = math.inf, None, 0, {}
         step = 0
         module.to(memory_format=torch.channels_last)  # as _to_input's batches
+        average = _WeightAverage(module, self.ema) if self.ema > 0 else None
         for step in range(1, s.max_steps + 1):
             frac = min(1.0, max(step / s.max_steps,
                                 (time.process_time() - self.cpu0) / s.max_seconds))
@@ -546,9 +554,12 @@ class _Loop:
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             self.opt.step()
+            if average is not None:
+                average.update(module)
             last = frac >= 1.0 or step == s.max_steps
             if step % s.eval_every == 0 or last:
                 module.eval()
+                trained = average.swap_in(module) if average is not None else None
                 with torch.no_grad():
                     info = eval_fn()
                 info = {"loss": float(loss.detach()), **info}
@@ -558,6 +569,8 @@ class _Loop:
                     best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
                 else:
                     bad += 1
+                if trained is not None:
+                    module.load_state_dict(trained)
                 if bad >= s.patience or last:
                     break
         if best_state is not None:
@@ -566,6 +579,32 @@ class _Loop:
         return {f"{self.name}_best_{key}": best, f"{self.name}_steps": step,
                 f"{self.name}_s": round(time.perf_counter() - self.t0, 1),
                 f"{self.name}_cpu_s": round(time.process_time() - self.cpu0, 1)}
+
+
+class _WeightAverage:
+    """Exponential moving average of a module's floating-point weights and buffers, with a
+    warm-up (decay ``min(decay, (1 + n) / (10 + n))`` after n updates) so that the first
+    steps' weights do not linger in it."""
+
+    def __init__(self, module: torch.nn.Module, decay: float) -> None:
+        self.decay, self.n = decay, 0
+        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, module: torch.nn.Module) -> None:
+        d = min(self.decay, (1 + self.n) / (10 + self.n))
+        self.n += 1
+        for k, v in module.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.state[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self.state[k].copy_(v)
+
+    def swap_in(self, module: torch.nn.Module) -> dict[str, torch.Tensor]:
+        """Load the average into ``module``; returns the trained weights to load back."""
+        trained = {k: v.detach().clone() for k, v in module.state_dict().items()}
+        module.load_state_dict(self.state)
+        return trained
 
 
 # -- position net ---------------------------------------------------------------------------------
@@ -939,7 +978,8 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
                                  s.orient_blur)
             return _orient_loss(model.orientation(x), a, cfg.n_bins)
 
-        out = _Loop("orientation", model.orientation.parameters(), s, cb).run(
+        out = _Loop("orientation", model.orientation.parameters(), s, cb,
+                    ema=s.orient_ema).run(
             model.orientation, step_fn, eval_fn, "val_score")
         model.orientation.eval()
         with torch.no_grad():
