@@ -555,7 +555,7 @@ class _Loop:
             loss.backward()
             self.opt.step()
             if average is not None:
-                average.update(module)
+                average.update()
             last = frac >= 1.0 or step == s.max_steps
             if step % s.eval_every == 0 or last:
                 module.eval()
@@ -588,17 +588,20 @@ class _WeightAverage:
 
     def __init__(self, module: torch.nn.Module, decay: float) -> None:
         self.decay, self.n = decay, 0
-        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+        # The state dict's tensors share storage with the module's: the optimiser's steps
+        # and load_state_dict (in place) show in them, so they are taken once.
+        live = module.state_dict()
+        self.names = [k for k, v in live.items() if v.dtype.is_floating_point]
+        self.live = [live[k] for k in self.names]
+        self.state = {k: v.detach().clone() for k, v in live.items()}
+        self.average = [self.state[k] for k in self.names]
 
     @torch.no_grad()
-    def update(self, module: torch.nn.Module) -> None:
+    def update(self) -> None:
         d = min(self.decay, (1 + self.n) / (10 + self.n))
         self.n += 1
-        for k, v in module.state_dict().items():
-            if v.dtype.is_floating_point:
-                self.state[k].mul_(d).add_(v.detach(), alpha=1 - d)
-            else:
-                self.state[k].copy_(v)
+        torch._foreach_mul_(self.average, d)
+        torch._foreach_add_(self.average, self.live, alpha=1 - d)
 
     def swap_in(self, module: torch.nn.Module) -> dict[str, torch.Tensor]:
         """Load the average into ``module``; returns the trained weights to load back."""
