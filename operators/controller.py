@@ -342,8 +342,9 @@ class CameraState:
     robot_width: RobotWidth | None = None  # from the mask's sidecar, when it has one
     error: str = ""
     controller: HeadingController = field(default_factory=HeadingController)
-    #: (u, v) of the target -> its field, newest last; emptied when the mask changes
-    fields: dict[tuple[float, float], Field] = field(default_factory=dict)
+    #: (u, v) of the target (with a hash of the exits for a crossing) -> its field, newest
+    #: last; emptied when the mask changes
+    fields: dict[tuple, Field] = field(default_factory=dict)
     #: the mask eroded by the planning margin: it does not depend on the goal, so it is made
     #: once per mask and reused by every field and aim (None: not made yet)
     eroded: np.ndarray | None = None
@@ -362,6 +363,8 @@ class Controller:
         self.clock = clock
         self._field_settings = settings.field_settings()
         self.cams: dict[str, CameraState] = {}
+        #: masks and fields of cameras this controller does not control, for crossings
+        self.peers: dict[str, CameraState] = {}
         self.target: Target | None = None
         self.seq = 0
         self.heading_overrides = 0  # detections steered by the heading from motion
@@ -457,20 +460,25 @@ class Controller:
 
     def _take(self, cam: str, u: float, v: float, goal_id: str, stamp_ns: int,
               plan: Plan | None = None, step: int = 0, active: bool = True,
-              through: bool = False, aim: tuple[float, float] | None = None) -> list:
+              through: bool = False, aim: tuple[float, float] | None = None,
+              crossing: Goal | None = None) -> list:
         """Build the field and make (u, v) in ``cam`` the target (or, for a waypoint with an
-        ``aim``, the point on the way from (u, v) to it: :meth:`_aimed`); publications to
-        send."""
+        ``aim``, the point on the way from (u, v) to it: :meth:`_aimed`; for a Goal with
+        exits, the exit :meth:`_crossing_field` picks); publications to send."""
         state = self.cams[cam]
         steps = len(plan.steps) if plan else 0
         if state.mask is None and not self._load(state):
             return [self._status("failed", stamp_ns, goal_id=goal_id, cam=cam, step=step,
                                  steps=steps, detail=f"camera {cam} has no drivable mask: "
                                                      f"{state.error}")]
-        if through and aim is not None and self.settings.aim_clearance_px > 0:
+        crossed = self._crossing_field(state, crossing) if crossing is not None else None
+        if crossed is not None:
+            fld = crossed
+            u, v = fld.goal
+        elif through and aim is not None and self.settings.aim_clearance_px > 0:
             u, v = self._aimed(state, u, v, aim)
         try:
-            fld = self._field(state, u, v)
+            fld = crossed or self._field(state, u, v)
         except FieldError as exc:
             return [self._status("failed", stamp_ns, goal_id=goal_id, cam=cam, step=step,
                                  steps=steps, detail=f"bad target in camera {cam}: {exc}")]
@@ -484,17 +492,75 @@ class Controller:
     def _field(self, state: CameraState, u: float, v: float) -> Field:
         """The field towards (u, v), built once per target: a Plan and the planner's step
         Goal for the same pixel, or a target met again, reuse it (~10-30 ms each)."""
-        key = (round(u, 2), round(v, 2))
+        assert state.mask is not None
+        return self._cached(state, (round(u, 2), round(v, 2)), lambda: make_field(
+            self.settings.field, self._planning_mask(state, u, v), (u, v),
+            self._field_settings))
+
+    def _cached(self, state: CameraState, key: tuple, build: Callable[[], Field]) -> Field:
+        """The field cached under ``key``, or ``build()``'s, kept as the newest of at most
+        ``field_cache``."""
         fld = state.fields.pop(key, None)
         if fld is None:
-            assert state.mask is not None
-            fld = make_field(self.settings.field, self._planning_mask(state, u, v), (u, v),
-                             self._field_settings)
+            fld = build()
         if self.settings.field_cache > 0:
             state.fields[key] = fld  # newest last
             while len(state.fields) > self.settings.field_cache:
                 state.fields.pop(next(iter(state.fields)))
         return fld
+
+    def _crossing_field(self, state: CameraState, goal: Goal) -> Field | None:
+        """The field of a handover step towards the cheapest of its exits (see
+        :class:`~relay.messages.Goal`): each exit's cost to go is the next camera's field
+        value towards its target at the exit's pixel there (through the homography),
+        turned into this camera's px by the homography's local scale. The field's goal is
+        the exit with the least, every other exit a source with its extra cost, so the
+        robot heads for whichever way is cheapest from where it is. None (drive to the
+        step's point instead) when the next camera has no mask, its target is not
+        drivable, or no exit is drivable in both cameras."""
+        if self.settings.field != "geodesic" or goal.next_target is None:
+            return None
+        peer = self.cams.get(goal.next_cam) or self.peers.get(goal.next_cam)
+        if peer is None:
+            peer = self.peers[goal.next_cam] = CameraState(goal.next_cam)
+        if peer.mask is None and not self._load(peer):
+            return None
+        try:
+            ahead = self._field(peer, *goal.next_target)
+        except FieldError as exc:
+            self.ctx.log.warning("goal %s: no crossing into camera %s: %s", goal.goal_id,
+                                 goal.next_cam, exc)
+            return None
+        a = np.asarray(goal.exits, np.float64)
+        h = np.asarray(goal.homography, np.float64).reshape(3, 3)
+        hom = np.c_[a, np.ones(len(a))] @ h.T
+        w = hom[:, 2]
+        ok = w > 1e-9  # in front of the next camera
+        b = hom[:, :2] / np.where(ok, w, 1.0)[:, None]
+        # |det| of the homography's Jacobian at a pixel is det(H) / w^3: px^2 there per px^2
+        # here, so the square root turns the next camera's px into this camera's.
+        scale = np.sqrt(np.abs(np.linalg.det(h)) / np.where(ok, w, 1.0) ** 3)
+        to_go = np.where(ok, ahead.values_at(b), np.inf) / np.maximum(scale, 1e-9)
+        self._planning_mask(state, *a[0])  # makes the eroded mask, if there is a margin
+        mask = state.eroded if state.eroded is not None else state.mask
+        assert mask is not None
+        on_mask = np.zeros(len(a), bool)
+        col, row = np.round(a[:, 0]).astype(np.int64), np.round(a[:, 1]).astype(np.int64)
+        inside = (col >= 0) & (col < mask.shape[1]) & (row >= 0) & (row < mask.shape[0])
+        on_mask[inside] = mask[row[inside], col[inside]] > 0
+        keep = ok & np.isfinite(to_go) & on_mask
+        if not keep.any():
+            return None
+        exits = np.c_[a[keep], to_go[keep]]
+        best = int(np.argmin(exits[:, 2]))
+        exits[:, 2] -= exits[best, 2]
+        goal_px = (float(exits[best, 0]), float(exits[best, 1]))
+        try:
+            return self._cached(state, (*goal_px, hash(exits.tobytes())), lambda: make_field(
+                self.settings.field, self._planning_mask(state, *goal_px), goal_px,
+                self._field_settings, exits=exits))
+        except FieldError:
+            return None
 
     def _aimed(self, state: CameraState, u: float, v: float,
                aim: tuple[float, float]) -> tuple[float, float]:
@@ -601,7 +667,8 @@ class Controller:
         if goal.cam not in self.cams:
             return out  # another camera's controller drives now
         out += self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns,
-                          through=goal.through, aim=goal.aim)
+                          through=goal.through, aim=goal.aim,
+                          crossing=goal if goal.exits else None)
         # The detection that made the planner hand over has usually reached this controller
         # before the goal did: answer it now rather than one frame later (and a simulator in
         # lockstep, waiting for the command of this frame, does not stall).

@@ -77,6 +77,11 @@ class PlannerOperatorSettings:
         _RELAY.aim_through_overlap, "drive on through the overlap towards the next target "
                                     "(the edge's homography) and hand over once the next "
                                     "camera sees the whole robot ahead of the handover point")
+    handover_exits: bool = setting(
+        _RELAY.handover_exits, "give a handover step's controller the edge's co-detections "
+                               "as exits: it drives to the one where the whole way, on "
+                               "through the next camera's field, is cheapest")
+    max_exits: int = setting(_RELAY.max_exits, "at most this many exits per handover step")
     overlap_px: float = setting(
         _RELAY.overlap_px, "that early handover only within this distance (px) of one of the "
                            "edge's co-detections: in the overlap it was learned from")
@@ -133,6 +138,7 @@ class PlannerOperatorSettings:
             mode=self.cost, handover_radius_px=self.handover_radius_px,
             early_handover_px=self.early_handover_px,
             aim_through_overlap=self.aim_through_overlap, overlap_px=self.overlap_px,
+            handover_exits=self.handover_exits, max_exits=self.max_exits,
             success_radius_px=self.success_radius_px,
             handover_timeout_s=self.handover_timeout_s, lost_timeout_s=self.lost_timeout_s,
             locate_timeout_s=self.locate_timeout_s, fresh_s=self.fresh_s,

@@ -118,6 +118,17 @@ class GeodesicSettings:
 # ---------------------------------------------------------------------------------- helpers
 
 
+def _check_exits(exits: np.ndarray | None, free: np.ndarray) -> np.ndarray:
+    """Exits as an (N, 3) float array of rows (u, v, cost to go >= 0 px), only those on
+    drivable pixels; FieldError for a malformed array."""
+    if exits is None:
+        return np.zeros((0, 3))
+    a = np.asarray(exits, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3 or not np.isfinite(a).all() or (a[:, 2] < 0).any():
+        raise FieldError("exits must be rows (u, v, cost to go >= 0 px), all finite")
+    return a[_is_free(free, a[:, :2])]
+
+
 def _check_inputs(mask: np.ndarray, goal: tuple[float, float]) -> tuple[np.ndarray, float, float]:
     if not isinstance(mask, np.ndarray) or mask.ndim != 2 or mask.dtype != np.uint8:
         raise InvalidMaskError("drivable mask must be a 2-D uint8 array (255 = drivable)")
@@ -455,6 +466,12 @@ class GeodesicField(Field):
     the reachable region, while pixels of other free components than the goal's are
     unreachable (value inf, direction None).
 
+    ``exits`` (rows u, v, cost to go px) are further places the travel may end: each is a
+    source with its cost to go instead of 0, so the value is the least of the travel to the
+    goal and, over the exits, the travel to one plus its cost. A handover step uses them
+    for the overlap with the next camera, each exit costed by the next camera's own field,
+    so that the robot crosses where the whole way is shortest (see operators/controller.py).
+
     Direction: within ``2.5 * downscale`` px of the goal, with a free straight line, the unit
     vector to the goal (exact sub-pixel goal); where the 4x4 cells around a point are all
     reached and obstacle-free, ``-grad`` of the bilinearly sampled value; elsewhere (next to
@@ -465,10 +482,12 @@ class GeodesicField(Field):
     """
 
     def __init__(self, mask: np.ndarray, goal: tuple[float, float],
-                 settings: GeodesicSettings | None = None) -> None:
+                 settings: GeodesicSettings | None = None,
+                 exits: np.ndarray | None = None) -> None:
         free, u, v = _check_inputs(mask, goal)
         super().__init__(free, (u, v))
         self.settings = settings or GeodesicSettings()
+        self.exits = _check_exits(exits, free)
         _, labels = cv2.connectedComponents(free, connectivity=8)
         self._labels = labels
         self._goal_label = int(labels[round(v), round(u)])
@@ -528,6 +547,8 @@ class GeodesicField(Field):
         seed = self._seed(cfree, cost, s)
         if seed is None:
             return None
+        if len(self.exits):
+            self._seed_exits(seed, cfree, cost, s)
         dist = _geodesic(cost * s, seed, rtol=_RTOL, blocked=None if s == 1 else blocked)
         reach = np.isfinite(dist)
         if s > 1:
@@ -547,6 +568,18 @@ class GeodesicField(Field):
             fill = finite[np.clip(lab.ravel() - 1, 0, len(src) - 1)].reshape(hc, wc)
             dist = np.where(reach, dist, fill + penalty * gap)
         return dist
+
+    def _seed_exits(self, seed: np.ndarray, cfree: np.ndarray, cost: np.ndarray,
+                    s: int) -> None:
+        """Lower ``seed`` at the cells of the exits to their cost to go plus the straight
+        travel cost from the exit to the cell centre (exits on blocked cells are skipped)."""
+        u, v, to_go = self.exits.T
+        col = np.clip(np.floor((u + 0.5) / s), 0, cfree.shape[1] - 1).astype(np.intp)
+        row = np.clip(np.floor((v + 0.5) / s), 0, cfree.shape[0] - 1).astype(np.intp)
+        ok = cfree[row, col]
+        row, col, u, v, to_go = row[ok], col[ok], u[ok], v[ok], to_go[ok]
+        offset = np.hypot((col + 0.5) * s - 0.5 - u, (row + 0.5) * s - 0.5 - v)
+        np.minimum.at(seed, (row, col), to_go + cost[row, col] * offset)
 
     def _seed(self, cfree: np.ndarray, cost: np.ndarray, s: int) -> np.ndarray | None:
         """Initial solver-grid values: the exact travel cost (px) from the sub-pixel goal to
@@ -737,14 +770,18 @@ class GeodesicField(Field):
 
 
 def make_field(kind: str, mask: np.ndarray, goal: tuple[float, float],
-               settings: PotentialSettings | GeodesicSettings | None = None) -> Field:
-    """Build a field by name: ``"potential"`` (the paper's) or ``"geodesic"``."""
+               settings: PotentialSettings | GeodesicSettings | None = None,
+               exits: np.ndarray | None = None) -> Field:
+    """Build a field by name: ``"potential"`` (the paper's) or ``"geodesic"`` (which alone
+    takes ``exits``: see :class:`GeodesicField`)."""
     if kind == "potential":
+        if exits is not None and len(exits):
+            raise FieldError("only the geodesic field takes exits")
         if settings is not None and not isinstance(settings, PotentialSettings):
             raise TypeError("potential field needs PotentialSettings")
         return PotentialField(mask, goal, settings)
     if kind == "geodesic":
         if settings is not None and not isinstance(settings, GeodesicSettings):
             raise TypeError("geodesic field needs GeodesicSettings")
-        return GeodesicField(mask, goal, settings)
+        return GeodesicField(mask, goal, settings, exits)
     raise ValueError(f"unknown field kind {kind!r}; known: potential, geodesic")

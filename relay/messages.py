@@ -30,7 +30,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 
 WIRE_MAJOR = 1
-WIRE_MINOR = 2  # 1: HandoverEdge.homography, Goal.aim; 2: Status.ended_ns
+WIRE_MINOR = 3  # 1: HandoverEdge.homography, Goal.aim; 2: Status.ended_ns; 3: Goal.exits
 #: Largest payload :func:`decode` accepts by default (a 640x480 JPEG is ~60 KB).
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 
@@ -280,7 +280,25 @@ class Goal:
     # off the image), so the controller may drive on past (u, v) towards it, through the
     # overlap with the next camera, instead of turning at the handover point. None: no aim.
     aim: tuple[float, float] | None = None
+    # With ``through``, the crossing into the next camera ``next_cam``: ``exits``, pixels of
+    # this camera where it saw the robot whole (the handover edge's co-detections),
+    # ``homography`` from this camera's pixels to its pixels, and ``next_target``, its
+    # target there. The controller then drives to the exit where the whole way, here and on
+    # to ``next_target`` there, is cheapest. Empty: drive to (u, v) (or towards ``aim``).
+    next_cam: str = ""
+    next_target: tuple[float, float] | None = None
+    homography: tuple[float, ...] = ()
+    exits: tuple[tuple[float, float], ...] = ()
     TAG: ClassVar[str]
+
+    def __post_init__(self) -> None:
+        _require(len(self.homography) in (0, 9),
+                 f"goal: a homography has 9 entries, got {len(self.homography)}")
+        crossing = (bool(self.next_cam), self.next_target is not None,
+                    bool(self.homography), bool(self.exits))
+        _require(all(crossing) or not any(crossing),
+                 "goal: next_cam, next_target, homography and exits come together")
+        _require(not self.exits or self.through, "goal: exits need through")
 
 
 @dataclass(frozen=True)

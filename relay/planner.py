@@ -39,7 +39,12 @@ as seen in ``c``'s image: ``c``'s controller drives on past the point towards it
 control passes as soon as ``n`` sees the whole robot (box clear of its image border) at
 least that close to its next target while the robot is in the overlap the edge was learned
 from (``overlap_px`` of one of its co-detections in ``c``), or sees it at all once ``c``'s
-controller has stopped at the end of that drive. If ``n`` has not seen
+controller has stopped at the end of that drive. With ``handover_exits`` (the default), a
+handover step's Goal instead carries the edge's co-detections as *exits*, with the
+homography, the next camera and its target: ``c``'s controller costs each exit by ``n``'s
+own field from the exit's pixel there and drives to the one where the whole way is
+cheapest (the way across the overlap a shortest path takes, not the point farthest from
+obstacles), and control passes as with an aim. If ``n`` has not seen
 it ``handover_timeout_s`` after the robot reached the handover region (or its controller
 stopped there), the handover failed: that edge is excluded and the relay
 re-plans. It also re-plans when a camera on the remaining route becomes unavailable (gone
@@ -381,6 +386,14 @@ class RelaySettings:
               "handover is then made as soon as the next camera sees the whole robot, "
               "in the overlap, at least as close to its next target as the handover "
               "point is")
+    handover_exits: bool = setting(
+        True, "give a handover step's controller the edge's co-detections as exits, with "
+              "the homography and the next camera's target: it costs each exit by the "
+              "next camera's field and drives to the one where the whole way is cheapest, "
+              "crossing the overlap there; the handover is made as with "
+              "aim_through_overlap (which it replaces where the edge has a homography)")
+    max_exits: int = setting(64, "at most this many exits per handover step (an even "
+                                 "sample of the edge's co-detections)")
     border_px: float = setting(
         2.0, "a detection box this close to the image edge (px) is cut, not whole")
     overlap_px: float = setting(
@@ -424,6 +437,8 @@ class RelaySettings:
                        "timeout_s", above=0)
         require_finite(self, "settle_s", "ack_timeout_s", "early_handover_px", "border_px",
                        "overlap_px", at_least=0)
+        if self.max_exits < 1:
+            raise ValueError(f"max_exits must be >= 1, got {self.max_exits}")
         if self.max_replans < 0:
             raise ValueError(f"max_replans must be >= 0, got {self.max_replans}")
         if not 0 <= self.weak_sighting_ratio <= 1:
@@ -490,7 +505,7 @@ class _Traversal:
     history: list[str] = field(default_factory=list)
     compute_s: float = 0.0
     said_waiting: bool = False
-    aimed: bool = False  # the current step's Goal carries an aim (see Relay._aim)
+    aimed: bool = False  # the current step's Goal carries an aim or exits (see Relay._aim)
 
 
 Message = Goal | Plan | Status | CmdVel
@@ -778,10 +793,26 @@ class Relay:
         if not t.history or t.history[-1] != step.cam:
             t.history.append(step.cam)
         through = t.step < len(t.route.cameras) - 1  # a handover point: pass it at speed
-        aim = self._aim(t) if through else None
-        t.aimed = aim is not None
+        crossing = self._crossing(t) if through else {}
+        aim = self._aim(t) if through and not crossing else None
+        t.aimed = aim is not None or bool(crossing)
         return [Goal(self.robot, step.cam, step.u, step.v, t.sub_id, self.now_ns,
-                     through=through, aim=aim)]
+                     through=through, aim=aim, **crossing)]
+
+    def _crossing(self, t: _Traversal) -> dict[str, Any]:
+        """The Goal fields of a handover step's crossing (``handover_exits``): the next
+        camera, its target, the edge's homography and an even sample of its co-detections;
+        {} when off or the edge has no homography or co-detections."""
+        assert t.route is not None
+        edge = t.route.edges[t.step]
+        if not (self.settings.handover_exits and len(edge.homography) == 9
+                and edge.cluster_px):
+            return {}
+        nxt = t.route.steps((t.goal.u, t.goal.v))[t.step + 1]
+        every = -(-len(edge.cluster_px) // self.settings.max_exits)
+        exits = tuple((round(u, 2), round(v, 2)) for u, v in edge.cluster_px[::every])
+        return {"next_cam": edge.dst, "next_target": (nxt.u, nxt.v),
+                "homography": edge.homography, "exits": exits}
 
     def _aim(self, t: _Traversal) -> tuple[float, float] | None:
         """Where the next step's target lies in the current camera's image, through the

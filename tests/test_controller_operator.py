@@ -652,6 +652,34 @@ def test_clearance_weight_reaches_the_field_and_is_checked(mask_dir):
         ControllerOperatorSettings(robot=ROBOT, clearance_weight_px=-1.0)
 
 
+def crossing_goal(next_cam, next_target):
+    """A handover step in camera 7 into ``next_cam``, whose image continues 7's 100 px to the
+    right (u there = u in 7 - 100), with two exits on 7's right: (150, 20) and (150, 100)."""
+    return Goal(robot=ROBOT, cam="7", u=120.0, v=20.0, goal_id="g1", stamp_ns=5,
+                through=True, next_cam=next_cam, next_target=next_target,
+                homography=(1.0, 0.0, -100.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
+                exits=((150.0, 20.0), (150.0, 100.0)))
+
+
+def test_a_crossing_drives_to_the_exit_cheapest_on_through_the_next_camera(mask_dir):
+    """The controller of camera 7 costs each exit by camera 8's own field from the exit's
+    pixel there (8's mask, loaded as a peer's): the field's goal is the exit from which the
+    whole way is shortest, and the field's value elsewhere counts the way on. Without the
+    next camera's mask it drives to the step's point."""
+    h = make(mask_dir, cams=("7",))
+    h.send(K.goal(ROBOT), crossing_goal("8", (50.0, 100.0)))  # (150, 100) in 7
+    fld = h.operator.target.field
+    assert fld.goal == (150.0, 100.0)
+    # From the top exit the way on is 80 px down camera 8's image: its value there.
+    assert fld.value(150.0, 20.0) == pytest.approx(80.0, rel=0.1)
+    h.send(K.goal(ROBOT), crossing_goal("8", (50.0, 20.0)))  # now the top exit is cheapest
+    assert h.operator.target.field.goal == (150.0, 20.0)
+    assert "8" in h.operator.peers and "8" not in h.operator.cams
+    h.send(K.goal(ROBOT), crossing_goal("9", (50.0, 100.0)))  # no mask for camera 9
+    assert h.operator.target.field.goal == (120.0, 20.0)
+    assert [m.state for m in of(h.outputs, Status)][-1] == "driving"
+
+
 def test_probe_settings_are_checked():
     with pytest.raises(ValueError, match="probe_speed"):
         ControllerOperatorSettings(robot=ROBOT, probe_speed=0.5)

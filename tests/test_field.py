@@ -276,3 +276,27 @@ def test_goal_near_a_wall_and_subpixel_goal() -> None:
     path = follow(f, (300, 100))
     assert f.goal_distance(*path[-1]) < 5.0
     assert free_along(m, path)
+
+
+def test_exits_with_a_cost_to_go_pull_the_path_to_the_cheapest_way_out() -> None:
+    """Exits are extra places the travel may end, each with a cost to go from there: the
+    value is the least of the travel to the goal and, over the exits, the travel there plus
+    its cost, and the descent leads to whichever is cheapest from where the robot is."""
+    m = room()
+    goal = (600.0, 240.0)
+    exits = np.array([[100.0, 60.0, 50.0], [100.0, 420.0, 0.0], [5.0, 5.0, 0.0]])
+    plain = GeodesicField(m, goal, GeodesicSettings(clearance_weight_px=0))
+    f = GeodesicField(m, goal, GeodesicSettings(clearance_weight_px=0), exits=exits)
+    assert len(f.exits) == 2  # (5, 5) is off the drivable region: ignored
+    # Far from every exit the goal is nearest: unchanged values.
+    assert f.value(590.0, 240.0) == pytest.approx(plain.value(590.0, 240.0), abs=1.0)
+    # Next to an exit: its cost plus the short way there.
+    assert f.value(100.0, 430.0) == pytest.approx(10.0, abs=2.5)
+    assert f.value(100.0, 70.0) == pytest.approx(60.0, abs=2.5)
+    # From (150, 240) the robot heads for the free exit below, not the goal nor the one above.
+    path = follow(f, (150.0, 240.0))
+    assert math.dist(path[-1], (100.0, 420.0)) < 6.0
+    with pytest.raises(FieldError, match="exits"):
+        GeodesicField(m, goal, exits=np.array([[100.0, 60.0, -1.0]]))
+    with pytest.raises(FieldError, match="exits"):
+        GeodesicField(m, goal, exits=np.array([[100.0, 60.0]]))

@@ -33,9 +33,14 @@ codetections = st.builds(
     m.CoDetection, stamp_ns=stamp, cam_a=st.just("7"), cam_b=st.just("8"),
     seq_a=st.integers(0, 10**6), seq_b=st.integers(0, 10**6), pixel_a=st.tuples(coord, coord),
     pixel_b=st.tuples(coord, coord), score=st.floats(0, 1), skew_ns=st.integers(0, 10**9))
-goals = st.builds(m.Goal, robot=text, cam=text, u=coord, v=coord, goal_id=st.text(max_size=8),
-                  stamp_ns=stamp, through=st.booleans(),
-                  aim=st.none() | st.tuples(coord, coord))
+goals = st.one_of(
+    st.builds(m.Goal, robot=text, cam=text, u=coord, v=coord, goal_id=st.text(max_size=8),
+              stamp_ns=stamp, through=st.booleans(), aim=st.none() | st.tuples(coord, coord)),
+    st.builds(m.Goal, robot=text, cam=text, u=coord, v=coord, goal_id=st.text(max_size=8),
+              stamp_ns=stamp, through=st.just(True), next_cam=text,
+              next_target=st.tuples(coord, coord),
+              homography=st.tuples(*[coord] * 9),
+              exits=st.lists(st.tuples(coord, coord), min_size=1, max_size=5).map(tuple)))
 cmds = st.builds(m.CmdVel, robot=text, v=st.floats(-2, 2), w=st.floats(-5, 5), stamp_ns=stamp,
                  seq=st.integers(0, 10**9), cam=st.text(max_size=4))
 statuses = st.builds(m.Status, robot=text, stamp_ns=stamp, state=st.sampled_from(
@@ -176,6 +181,18 @@ def test_semantic_validation():
     old = m.decode(_envelope("status", {"robot": "r", "stamp_ns": 5, "state": "succeeded"},
                              version=(m.WIRE_MAJOR, 1)))
     assert old.ended_ns == 0
+    crossing = {"next_cam": "5", "next_target": (1.0, 2.0), "homography": (1.0,) * 9,
+                "exits": ((3.0, 4.0),)}
+    m.Goal("r", "7", 0, 0, through=True, **crossing)
+    with pytest.raises(ValueError, match="come together"):
+        m.Goal("r", "7", 0, 0, through=True, **{**crossing, "exits": ()})
+    with pytest.raises(ValueError, match="exits need through"):
+        m.Goal("r", "7", 0, 0, **crossing)
+    with pytest.raises(ValueError, match="9 entries"):
+        m.Goal("r", "7", 0, 0, through=True, **{**crossing, "homography": (1.0,) * 4})
+    with pytest.raises(m.DecodeError, match="come together"):
+        m.decode(_envelope("goal", {"robot": "r", "cam": "7", "u": 0.0, "v": 0.0,
+                                    "next_cam": "5"}))
     with pytest.raises(ValueError, match="not a node"):
         m.CameraGraph(("7",), (m.HandoverEdge("7", "8", (0, 0), (0, 0)),))
     with pytest.raises(ValueError, match="self-loop"):

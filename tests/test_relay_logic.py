@@ -509,7 +509,8 @@ def whole(cam, t, center, half=5.0, size=(640, 480)):
 
 
 def aimed_start(**kw):
-    h = make(early_handover_px=0, **{"aim_through_overlap": True, **kw})
+    h = make(early_handover_px=0, **{"aim_through_overlap": True, "handover_exits": False,
+                                     **kw})
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
     out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
@@ -566,13 +567,41 @@ def test_stopped_at_the_end_of_an_aimed_drive_hands_over_to_the_next_camera():
 
 
 def test_without_co_detections_the_aim_is_the_next_target_itself():
-    h = make(early_handover_px=0, aim_through_overlap=True)
+    h = make(early_handover_px=0, aim_through_overlap=True, handover_exits=False)
     g = aimed_graph()
     edges = tuple(dataclasses.replace(e, cluster_px=()) for e in g.edges)
     h.send(K.graph_update(), GraphUpdate(dataclasses.replace(g, edges=edges)))
     see(h, 1.0, c7=(50.0, 50.0))
     out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
     assert of(out, Goal)[0].aim == pytest.approx((160.0, 60.0))
+
+
+def test_a_handover_step_carries_the_crossing_and_hands_over_in_the_overlap():
+    """With exits (the default) the step's Goal carries the crossing into camera 5: the
+    edge's co-detections, its homography, camera 5 and its target there (the next step's
+    point), in place of an aim; a sample of at most max_exits of them. Control passes as
+    with an aim: camera 5 sees the whole robot ahead of the point while it is in the
+    overlap."""
+    h = make(early_handover_px=0, max_exits=4)
+    h.send(K.graph_update(), GraphUpdate(aimed_graph()))
+    see(h, 1.0, c7=(50.0, 50.0))
+    out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
+    ack(h, 1.0)
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v, goal.through, goal.aim) == ("7", 100.0, 50.0, True,
+                                                                  None)
+    assert (goal.next_cam, goal.next_target, goal.homography) == ("5", (60.0, 10.0),
+                                                                  SHIFT_7_TO_5)
+    assert goal.exits == OVERLAP_7[::3] and len(goal.exits) == 4  # 11 co-detections
+    # Whole but farther from its target than the point is: no.
+    assert of(sight(h, 2.5, (60.0, 50.0), whole("5", 2.5, (10.0, 60.0))), Goal) == []
+    out = sight(h, 3.0, (60.0, 50.0), whole("5", 3.0, (20.0, 20.0)))
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.exits) == ("5", ())  # edge 5 -> 4 has no homography
+    assert statuses(out) == [("handover", "5", 1)]
+    # Off: the aim instead (or nothing), no crossing.
+    h, out = aimed_start(aim_through_overlap=False)
+    assert of(out, Goal)[0].exits == () and of(out, Goal)[0].next_cam == ""
 
 
 def test_onto_the_last_step_the_overlap_hands_over_even_when_not_ahead():
