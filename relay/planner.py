@@ -39,7 +39,7 @@ as seen in ``c``'s image: ``c``'s controller drives on past the point towards it
 control passes as soon as ``n`` sees the whole robot (box clear of its image border) at
 least that close to its next target while the robot is in the overlap the edge was learned
 from (``overlap_px`` of one of its co-detections in ``c``), or sees it at all once ``c``'s
-controller has stopped at the end of that drive. With ``handover_exits`` (the default), a
+controller has stopped at the end of that drive. With ``handover_exits`` (opt-in), a
 handover step's Goal instead carries the edge's co-detections as *exits*, with the
 homography, the next camera and its target: ``c``'s controller costs each exit by ``n``'s
 own field from the exit's pixel there and drives to the one where the whole way is
@@ -387,11 +387,11 @@ class RelaySettings:
               "in the overlap, at least as close to its next target as the handover "
               "point is")
     handover_exits: bool = setting(
-        True, "give a handover step's controller the edge's co-detections as exits, with "
-              "the homography and the next camera's target: it costs each exit by the "
-              "next camera's field and drives to the one where the whole way is cheapest, "
-              "crossing the overlap there; the handover is made as with "
-              "aim_through_overlap (which it replaces where the edge has a homography)")
+        False, "give a handover step's controller the edge's co-detections as exits, with "
+               "the homography and the next camera's target: it costs each exit by the "
+               "next camera's field and drives to the one where the whole way is cheapest, "
+               "crossing the overlap there; the handover is made as with "
+               "aim_through_overlap (which it replaces where the edge has a homography)")
     max_exits: int = setting(64, "at most this many exits per handover step (an even "
                                  "sample of the edge's co-detections)")
     border_px: float = setting(

@@ -577,12 +577,12 @@ def test_without_co_detections_the_aim_is_the_next_target_itself():
 
 
 def test_a_handover_step_carries_the_crossing_and_hands_over_in_the_overlap():
-    """With exits (the default) the step's Goal carries the crossing into camera 5: the
+    """With exits (handover_exits) the step's Goal carries the crossing into camera 5: the
     edge's co-detections, its homography, camera 5 and its target there (the next step's
     point), in place of an aim; a sample of at most max_exits of them. Control passes as
     with an aim: camera 5 sees the whole robot ahead of the point while it is in the
     overlap."""
-    h = make(early_handover_px=0, max_exits=4)
+    h = make(early_handover_px=0, max_exits=4, handover_exits=True)
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
     out = h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
@@ -599,8 +599,8 @@ def test_a_handover_step_carries_the_crossing_and_hands_over_in_the_overlap():
     [goal] = of(out, Goal)
     assert (goal.cam, goal.exits) == ("5", ())  # edge 5 -> 4 has no homography
     assert statuses(out) == [("handover", "5", 1)]
-    # Off: the aim instead (or nothing), no crossing.
-    h, out = aimed_start(aim_through_overlap=False)
+    # Off (the default): the aim instead (or nothing), no crossing.
+    h, out = aimed_start(aim_through_overlap=False, handover_exits=False)
     assert of(out, Goal)[0].exits == () and of(out, Goal)[0].next_cam == ""
 
 
