@@ -79,7 +79,15 @@ from relay.drivable import (
     erode_for_robot,
     load_mask,
 )
-from relay.field import Field, FieldError, GeodesicSettings, clearance_map, make_field
+from relay.field import (
+    Field,
+    FieldError,
+    GeodesicSettings,
+    clearance_map,
+    drivable_at,
+    make_field,
+)
+from relay.handover import map_points
 from relay.keys import check_name
 from relay.messages import CameraInfo, CmdVel, Detection, Goal, Plan, Status
 
@@ -473,8 +481,7 @@ class Controller:
                                                      f"{state.error}")]
         crossed = self._crossing_field(state, crossing) if crossing is not None else None
         if crossed is not None:
-            fld = crossed
-            u, v = fld.goal
+            u, v = crossed.goal
         elif through and aim is not None and self.settings.aim_clearance_px > 0:
             u, v = self._aimed(state, u, v, aim)
         try:
@@ -532,23 +539,11 @@ class Controller:
                                  goal.next_cam, exc)
             return None
         a = np.asarray(goal.exits, np.float64)
-        h = np.asarray(goal.homography, np.float64).reshape(3, 3)
-        hom = np.c_[a, np.ones(len(a))] @ h.T
-        w = hom[:, 2]
-        ok = w > 1e-9  # in front of the next camera
-        b = hom[:, :2] / np.where(ok, w, 1.0)[:, None]
-        # |det| of the homography's Jacobian at a pixel is det(H) / w^3: px^2 there per px^2
-        # here, so the square root turns the next camera's px into this camera's.
-        scale = np.sqrt(np.abs(np.linalg.det(h)) / np.where(ok, w, 1.0) ** 3)
-        to_go = np.where(ok, ahead.values_at(b), np.inf) / np.maximum(scale, 1e-9)
-        self._planning_mask(state, *a[0])  # makes the eroded mask, if there is a margin
-        mask = state.eroded if state.eroded is not None else state.mask
-        assert mask is not None
-        on_mask = np.zeros(len(a), bool)
-        col, row = np.round(a[:, 0]).astype(np.int64), np.round(a[:, 1]).astype(np.int64)
-        inside = (col >= 0) & (col < mask.shape[1]) & (row >= 0) & (row < mask.shape[0])
-        on_mask[inside] = mask[row[inside], col[inside]] > 0
-        keep = ok & np.isfinite(to_go) & on_mask
+        there, scale = map_points(goal.homography, a)  # NaN: behind the next camera
+        ok = np.isfinite(there).all(axis=1)
+        to_go = np.where(ok, ahead.values_at(np.where(ok[:, None], there, 0.0)), np.inf) / \
+            np.maximum(np.nan_to_num(scale, nan=1.0), 1e-9)
+        keep = ok & np.isfinite(to_go) & drivable_at(self._eroded(state), a)
         if not keep.any():
             return None
         exits = np.c_[a[keep], to_go[keep]]
@@ -597,6 +592,32 @@ class Controller:
         last = int(clear_enough[-1])
         return float(pu[last]), float(pv[last])
 
+    def _eroded(self, state: CameraState) -> np.ndarray:
+        """The stored mask eroded by the planning margin (made once per mask), or the mask
+        itself without a margin."""
+        mask = state.mask
+        assert mask is not None
+        s = self.settings
+        if state.eroded is None:
+            scaled = self._scaled_width(state)
+            if scaled is not None:
+                state.eroded = erode_for_robot(mask, scaled, s.robot_margin_extra_px)
+            elif s.mask_margin_px > 0:
+                size = 2 * math.ceil(s.mask_margin_px) + 1
+                state.eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                                         (size, size)))
+            else:
+                return mask
+        return state.eroded
+
+    def _scaled_width(self, state: CameraState) -> RobotWidth | None:
+        """The robot's width scaled by ``robot_margin_share``: the planning margin's, when
+        the mask's sidecar has the width and the share is on."""
+        s, w = self.settings, state.robot_width
+        if w is None or s.robot_margin_share <= 0:
+            return None
+        return RobotWidth(s.robot_margin_share * w.a, s.robot_margin_share * w.b)
+
     def _margin_px(self, state: CameraState, v: float) -> float:
         """The margin the planning mask keeps at image row ``v`` (px; 0 without one)."""
         s = self.settings
@@ -613,22 +634,12 @@ class Controller:
         way), the stored mask is used as it is."""
         mask = state.mask
         assert mask is not None
-        s = self.settings
-        width = state.robot_width if s.robot_margin_share > 0 else None
-        if width is not None:
-            scaled = RobotWidth(s.robot_margin_share * width.a, s.robot_margin_share * width.b)
-            if state.eroded is None:
-                state.eroded = erode_for_robot(mask, scaled, s.robot_margin_extra_px)
-            margin = float(scaled.at(v)) + s.robot_margin_extra_px
-        elif s.mask_margin_px > 0:
-            margin = s.mask_margin_px
-            if state.eroded is None:
-                size = 2 * math.ceil(margin) + 1
-                state.eroded = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
-                                                                         (size, size)))
-        else:
+        eroded = self._eroded(state)
+        if eroded is mask:
             return mask
-        eroded = state.eroded
+        scaled = self._scaled_width(state)
+        margin = (float(scaled.at(v)) + self.settings.robot_margin_extra_px
+                  if scaled is not None else self.settings.mask_margin_px)
         near_goal = np.zeros_like(mask)
         cv2.circle(near_goal, (round(u), round(v)), math.ceil(2 * margin), 255, -1)
         planned = np.where((eroded > 0) | ((near_goal > 0) & (mask > 0)), mask, 0)

@@ -44,6 +44,7 @@ __all__ = [
     "PotentialField",
     "PotentialSettings",
     "clearance_map",
+    "drivable_at",
     "make_field",
 ]
 
@@ -126,7 +127,7 @@ def _check_exits(exits: np.ndarray | None, free: np.ndarray) -> np.ndarray:
     a = np.asarray(exits, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 3 or not np.isfinite(a).all() or (a[:, 2] < 0).any():
         raise FieldError("exits must be rows (u, v, cost to go >= 0 px), all finite")
-    return a[_is_free(free, a[:, :2])]
+    return a[drivable_at(free, a[:, :2])]
 
 
 def _check_inputs(mask: np.ndarray, goal: tuple[float, float]) -> tuple[np.ndarray, float, float]:
@@ -181,9 +182,11 @@ def _pixel_index(mask: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return inside, np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)
 
 
-def _is_free(free: np.ndarray, p: np.ndarray) -> np.ndarray:
-    inside, row, col = _pixel_index(free, p)
-    return inside & (free[row, col] > 0)
+def drivable_at(mask: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Per point (rows u, v px): inside the image on a drivable (non-zero) pixel of
+    ``mask`` (0/1 or 0/255), the pixel being the one containing the point."""
+    inside, row, col = _pixel_index(mask, np.asarray(p, np.float64).reshape(-1, 2))
+    return inside & (mask[row, col] > 0)
 
 
 # ------------------------------------------------------------------------------ interface
@@ -681,7 +684,7 @@ class GeodesicField(Field):
             out[flat] = self._lowest_neighbour(p[flat])
         xi = np.clip(np.floor(x), 0, self.grid.shape[1] - 1).astype(np.intp)
         yi = np.clip(np.floor(y), 0, self.grid.shape[0] - 1).astype(np.intp)
-        edge = ~self._interior[yi, xi] & _is_free(self._free, p)
+        edge = ~self._interior[yi, xi] & drivable_at(self._free, p)
         if edge.any():
             out[edge] = self._visible_step(p[edge], out[edge])
 
@@ -728,7 +731,7 @@ class GeodesicField(Field):
                     break
                 n = max(2, math.ceil(2 * dist[i, j]) + 1)
                 t = np.linspace(0.0, 1.0, n)[:, None]
-                if _is_free(self._free, p[i] + t * delta[i, j]).all():
+                if drivable_at(self._free, p[i] + t * delta[i, j]).all():
                     out[i] = delta[i, j] / dist[i, j]
                     break
         return out
@@ -745,14 +748,14 @@ class GeodesicField(Field):
     def _segment_free(self, p: np.ndarray, goal: np.ndarray) -> np.ndarray:
         t = np.linspace(0.0, 1.0, 9)[None, :, None]
         pts = p[:, None, :] + t * (goal[None, None, :] - p[:, None, :])
-        return _is_free(self._free, pts.reshape(-1, 2)).reshape(len(p), -1).all(axis=1)
+        return drivable_at(self._free, pts.reshape(-1, 2)).reshape(len(p), -1).all(axis=1)
 
     def _avoid(self, p: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Turn directions whose look-ahead point is an obstacle by the smallest angle that
         clears it (robots at free pixels only; from an obstacle pixel any way out is fine)."""
         la = self.settings.lookahead_px
         valid = np.isfinite(out).all(axis=1)
-        blocked = valid & _is_free(self._free, p) & ~_is_free(self._free, p + la * out)
+        blocked = valid & drivable_at(self._free, p) & ~drivable_at(self._free, p + la * out)
         if not blocked.any():
             return out
         idx = np.flatnonzero(blocked)
@@ -762,7 +765,7 @@ class GeodesicField(Field):
             c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
             rot = np.stack([c * out[idx, 0] - s * out[idx, 1],
                             s * out[idx, 0] + c * out[idx, 1]], axis=1)
-            ok = ~done & _is_free(self._free, p[idx] + la * rot)
+            ok = ~done & drivable_at(self._free, p[idx] + la * rot)
             best[ok] = rot[ok]
             done |= ok
         out[idx] = best

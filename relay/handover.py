@@ -151,16 +151,29 @@ def invert_homography(h: tuple[float, ...]) -> tuple[float, ...]:
     return tuple(float(x) for x in (inv / abs(inv[2, 2])).ravel())
 
 
+def map_points(h: tuple[float, ...], points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 2) px through homography ``h``: the mapped points (N, 2), NaN rows for a
+    point on or beyond the horizon of the map (no image position in front of the camera),
+    and the map's local scale there, px of the other image per px of this one
+    (``sqrt(|det H| / w^3)``, from the Jacobian's determinant; NaN where not in front)."""
+    p = np.asarray(points, np.float64).reshape(-1, 2)
+    if len(h) != 9:
+        return np.full_like(p, np.nan), np.full(len(p), np.nan)
+    m = np.asarray(h, np.float64).reshape(3, 3)
+    hom = np.c_[p, np.ones(len(p))] @ m.T
+    w = hom[:, 2]
+    front = np.isfinite(w) & (w > 1e-9)
+    safe = np.where(front, w, 1.0)
+    mapped = np.where(front[:, None], hom[:, :2] / safe[:, None], np.nan)
+    scale = np.where(front, np.sqrt(np.abs(np.linalg.det(m)) / safe ** 3), np.nan)
+    return mapped, scale
+
+
 def map_point(h: tuple[float, ...], point: tuple[float, float]) -> tuple[float, float] | None:
     """``point`` (px) through homography ``h``; None without one, or for a point on or
     beyond the horizon of the map (no image position in front of the camera)."""
-    if len(h) != 9:
-        return None
-    u, v = point
-    w = h[6] * u + h[7] * v + h[8]
-    if not (math.isfinite(w) and w > 1e-9):
-        return None
-    x, y = (h[0] * u + h[1] * v + h[2]) / w, (h[3] * u + h[4] * v + h[5]) / w
+    mapped, _ = map_points(h, np.array([point], np.float64))
+    x, y = (float(c) for c in mapped[0])
     return (x, y) if math.isfinite(x) and math.isfinite(y) else None
 
 

@@ -737,7 +737,15 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     """
     root = Path(root)
     done = valid_chunks(root, "walk", log)
-    have = sum(len(read_chunk(p, "walk")["stamp_ns"]) for p in done)
+    # What the walk saw so far, frame by frame (the chunks on disk, then this run's): the
+    # extra legs' places are chosen from it, the same again when a rerun resumes.
+    boxes: list[np.ndarray] = []
+    straights: list[np.ndarray] = []
+    for path in done:
+        chunk_arrays = read_chunk(path, "walk")
+        boxes.append(np.asarray(chunk_arrays["det_box"], float).reshape(-1, 4))
+        straights.append(np.asarray(chunk_arrays["straight"], bool))
+    have = sum(len(b) for b in boxes)
     k = int(done[-1].stem.rsplit("_", 1)[1]) + 1 if done else 0  # never over a whole chunk
     rng = np.random.default_rng([s.seed, 13, k])
     fps = world.scenario.camera(cam).fps
@@ -752,11 +760,6 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     else:
         places = spin_locations(world, cam, n_spread, np.random.default_rng([s.seed, 14]))
     place_uv, place_size = place_pixels(world, cam, places)
-    # What the walk saw so far, frame by frame (the chunks on disk, then this run's): the
-    # extra legs' places are chosen from it, the same again when a rerun resumes.
-    history = [(c["det_box"], c["straight"]) for c in (read_chunk(p, "walk") for p in done)]
-    boxes = [np.asarray(h[0], float).reshape(-1, 4) for h in history]
-    straights = [np.asarray(h[1], bool) for h in history]
     leg_places: list[int] = []
 
     def leg_of(frame: int) -> int:
