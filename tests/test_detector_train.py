@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import itertools
 import math
 import shutil
 
@@ -28,6 +29,7 @@ from relay.detector.collect import (
     place_pixels,
     save_chunk,
     spin_locations,
+    unpack_jpegs,
 )
 from relay.detector.labels import headings_from_track, wrap_angle
 from relay.detector.model import (
@@ -48,6 +50,7 @@ from relay.detector.train import (
     orient_data,
     paste,
     pasted_frames,
+    photometric,
     position_data,
     robot_cutout,
     size_by_row,
@@ -314,6 +317,29 @@ def test_walk_stays_in_boundary_and_labels_heading(world: World, tmp_path) -> No
     assert sum(len(c["stamp_ns"]) for c in load_kind(tmp_path, "walk")) == TINY.walk_frames
 
 
+class _RecordingDetector(_TruthDetector):
+    """The truth detector that also keeps every frame it was given."""
+
+    def __init__(self, world: World):
+        super().__init__(world)
+        self.frames: list[np.ndarray] = []
+
+    def detect(self, frame: np.ndarray, with_heading: bool = True) -> DetectorOutput:
+        self.frames.append(frame.copy())
+        return super().detect(frame, with_heading)
+
+
+def test_walk_stores_the_frames_its_detector_saw(world: World, tmp_path) -> None:
+    """The walk's chunks hold the very JPEG frames the detector was shown, so its stored
+    boxes and the pixels training reads them on are the same frame's."""
+    det = _RecordingDetector(world)
+    collect_walk(world, CAM, tmp_path, det, TINY)
+    stored = [f for ch in load_kind(tmp_path, "walk") for f in unpack_jpegs(ch)]
+    assert len(stored) == len(det.frames) == TINY.walk_frames
+    assert all(np.array_equal(a, b) for a, b in zip(stored, det.frames, strict=True))
+    assert any(not np.array_equal(a, b) for a, b in itertools.pairwise(stored))
+
+
 def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) -> None:
     """Two legs of 200 frames: the second starts where the installer sets the robot down
     (the second of two spread places), not where the first ended, and no straight run, so
@@ -420,6 +446,55 @@ def _dot_frames(n: int, rng: np.random.Generator) -> OrientData:
         boxes.append((33.5, 33.5, 62.5, 62.5))
         heading.append(a)
     return OrientData(frames, np.array(boxes), np.array(heading), np.zeros(n, bool))
+
+
+class _NoFrames(list):
+    """Frames that must not be read below index ``start`` (their crops are cached)."""
+
+    def __init__(self, frames: list[np.ndarray], start: int):
+        super().__init__(frames)
+        self.start = start
+
+    def __getitem__(self, i):  # type: ignore[override]
+        assert i >= self.start, f"frame {i} decoded again"
+        return super().__getitem__(i)
+
+
+def test_orientation_context_reuses_the_crops_made_for_the_same_first_frames() -> None:
+    """The spin stage's set starts with the walk's frames: their context crops are taken
+    from the walk set's cache, only the new frames' are made, and the result is what
+    making them all afresh gives. Other crop settings make them afresh."""
+    walk = _dot_frames(10, np.random.default_rng(5))
+    more = _dot_frames(6, np.random.default_rng(6))
+    cfg = DetectorConfig(orient_mask=False)
+    walk_ctx = _orient_context(walk, cfg)
+
+    def both(frames, context):
+        return OrientData(frames, np.r_[walk.boxes, more.boxes],
+                          np.r_[walk.heading, more.heading], np.zeros(16, bool),
+                          context=context)
+
+    fresh = _orient_context(both(walk.frames + more.frames, None), cfg)
+    cached = both(_NoFrames(walk.frames + more.frames, 10), walk.context)
+    assert np.array_equal(_orient_context(cached, cfg), fresh)
+    assert np.array_equal(fresh[:10], walk_ctx)
+    other = dataclasses.replace(cfg, orient_margin=cfg.orient_margin * 1.3)
+    with pytest.raises(AssertionError, match="decoded again"):
+        _orient_context(both(_NoFrames(walk.frames + more.frames, 10), walk.context), other)
+
+
+def test_photometric_noise_is_per_sample_repeatable_and_bounded() -> None:
+    """Sensor noise from the bank: each sample's own (uncorrelated with the others'), of
+    the drawn strength (at most 5 grey levels), and the same for the same seed."""
+    x = np.full((24, 40, 40, 3), 128, np.uint8)
+    y = photometric(x, np.random.default_rng(1))
+    assert y.dtype == np.float32 and np.array_equal(y, photometric(x, np.random.default_rng(1)))
+    assert not np.array_equal(y, photometric(x, np.random.default_rng(2)))
+    resid = (y - y.mean(axis=(1, 2), keepdims=True)).reshape(24, -1)
+    std = resid.std(1)
+    assert std.max() < 5.05 and std.min() < 2.0 < std.max()
+    corr = np.corrcoef(resid[std > 1.0])
+    assert np.abs(corr[~np.eye(len(corr), dtype=bool)]).max() < 0.1
 
 
 def test_orientation_augmentation_turns_crop_and_label_alike() -> None:

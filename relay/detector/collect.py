@@ -100,18 +100,25 @@ def save_chunk(path: Path, **arrays: np.ndarray) -> None:
     write_atomic(path, buf.getvalue())
 
 
-def pack_jpegs(frames: list[np.ndarray], quality: int) -> dict[str, np.ndarray]:
-    """JPEG-encode frames (as the camera edge would) into ``jpeg`` + ``jpeg_off`` arrays."""
-    blobs = []
-    for f in frames:
-        ok, buf = cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, quality])
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
-        blobs.append(buf.ravel())
+def encode_jpeg(frame: np.ndarray, quality: int) -> np.ndarray:
+    """A frame's JPEG bytes (uint8, 1-D), as the camera edge would send them."""
+    ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.ravel()
+
+
+def pack_encoded(blobs: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """Frames' JPEG bytes (:func:`encode_jpeg`) as a chunk's ``jpeg`` + ``jpeg_off``."""
     off = np.zeros(len(blobs) + 1, np.int64)
     off[1:] = np.cumsum([len(b) for b in blobs])
     data = np.concatenate(blobs) if blobs else np.zeros(0, np.uint8)
     return {"jpeg": data, "jpeg_off": off}
+
+
+def pack_jpegs(frames: list[np.ndarray], quality: int) -> dict[str, np.ndarray]:
+    """JPEG-encode frames (as the camera edge would) into ``jpeg`` + ``jpeg_off`` arrays."""
+    return pack_encoded([encode_jpeg(f, quality) for f in frames])
 
 
 def unpack_jpegs(chunk: Any, which: Any = None) -> list[np.ndarray]:
@@ -190,8 +197,7 @@ def load_kind(root: Path, kind: str) -> list[dict[str, np.ndarray]]:
 
 def jpeg_roundtrip(frame: np.ndarray, quality: int) -> np.ndarray:
     """What a detector behind the network sees of a rendered frame."""
-    _ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return cv2.imdecode(encode_jpeg(frame, quality), cv2.IMREAD_COLOR)
 
 
 # -- spins and negatives --------------------------------------------------------------------
@@ -785,15 +791,15 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     leg = leg_of(have)
     set_down(leg)
     walker = _Walker(boundary, s, fps, rng)
-    frames: list[np.ndarray] = []
+    jpegs: list[np.ndarray] = []  # the frames as sent: what the detector saw, and is stored
     chunk = WalkChunk()
     resets, t0, err, missed = 0, time.perf_counter(), [], 0
     true_heading: list[float] = []  # scoring only: the labels' error in the summary
     label_err: list[np.ndarray] = []
     n_new = max(0, s.walk_frames - have)
     for i in range(n_new):
-        frame = world.render(cam)
-        o = detector.detect(jpeg_roundtrip(frame, q), with_heading=False)
+        jpegs.append(encode_jpeg(world.render(cam), q))
+        o = detector.detect(cv2.imdecode(jpegs[-1], cv2.IMREAD_COLOR), with_heading=False)
         v, w = walker.command(o.seen, o.center, o.bbox)
         straight = w == 0.0 and walker.straight_for > s.settle_frames
         t = world.truth(cam)  # scoring the detections only (summary), never acted on
@@ -801,7 +807,6 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
             err.append(math.dist(o.center, t.center))
         true_heading.append(t.heading_img if t.heading_img is not None else math.nan)
         missed += (not o.seen) and t.visible_fraction >= 0.99
-        frames.append(frame)
         chunk.add(world.time_ns, o.seen, o.center, o.bbox, v, w, straight)
         boxes.append(np.array([o.bbox if o.seen else (np.nan,) * 4], float))
         straights.append(np.array([straight]))
@@ -818,8 +823,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
             lab = headings_from_segments(np.array(chunk.center, np.float64),
                                          np.array(chunk.stamp, np.int64),
                                          np.array(chunk.straight, bool))
-            chunk.save(root / f"walk_{k:03d}.npz", pack_jpegs(frames, q))
-            frames.clear()
+            chunk.save(root / f"walk_{k:03d}.npz", pack_encoded(jpegs))
+            jpegs.clear()
             ok = np.isfinite(lab)
             label_err.append(np.degrees(np.abs(wrap_angle(lab[ok] -
                                                           np.array(true_heading)[ok]))))

@@ -33,6 +33,7 @@ set is whole straight runs.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 import time
@@ -134,20 +135,37 @@ def print_progress(stage: str, step: int, total: int, info: dict[str, float]) ->
 
 # -- augmentation ---------------------------------------------------------------------------
 
+NOISE_BANK_SEED = 0x5EED  # the sensor-noise bank's seed: the same bank in every process
+
+
+@functools.cache
+def _noise_bank(size: int) -> np.ndarray:
+    return np.random.default_rng(NOISE_BANK_SEED).standard_normal(size, dtype=np.float32)
+
+
 def photometric(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """uint8 (B, H, W, 3) -> float32 in [0, 255]: per-sample contrast, brightness, colour
-    gain and Gaussian noise (sensor noise and exposure flicker of other days)."""
+    gain and Gaussian noise (sensor noise and exposure flicker of other days).
+
+    Each sample's unit noise is a window at a random place in one fixed bank of normal
+    draws, several samples long: drawing it afresh took three quarters of the time of an
+    orientation batch.
+    """
     b = x.shape[0]
     y = x.astype(np.float32)
     mean = y.mean(axis=(1, 2, 3), keepdims=True)
     contrast = rng.uniform(0.75, 1.3, (b, 1, 1, 1)).astype(np.float32)
     bright = rng.uniform(-25, 25, (b, 1, 1, 1)).astype(np.float32)
     gain = rng.uniform(0.92, 1.08, (b, 1, 1, 3)).astype(np.float32)
-    y = (y - mean) * contrast + mean + bright
-    y *= gain
-    y += rng.normal(0, 1, y.shape).astype(np.float32) * rng.uniform(0, 5, (b, 1, 1, 1)
-                                                                    ).astype(np.float32)
-    return np.clip(y, 0, 255)
+    sigma = rng.uniform(0, 5, b).astype(np.float32)
+    # ((y - mean) * contrast + mean + bright) * gain, in two passes
+    y *= contrast * gain
+    y += (mean * (1 - contrast) + bright) * gain
+    n = y[0].size
+    bank = _noise_bank(max(1 << 22, 8 * n))
+    for k, start in enumerate(rng.integers(0, bank.size - n, b)):
+        y[k] += bank[start:start + n].reshape(y.shape[1:]) * sigma[k]
+    return np.clip(y, 0, 255, out=y)
 
 
 def _to_input(y: np.ndarray) -> torch.Tensor:
@@ -177,6 +195,11 @@ class OrientData:
     heading: np.ndarray  # (N,) rad labels from motion
     val: np.ndarray
     background: np.ndarray | None = None  # the empty scene, for masked crops
+    # The context crops (:func:`_orient_context`) of the first frames, as (the settings
+    # that made them, crops): the spin stage's set starts with the walk's frames, whose
+    # crops (a JPEG decode and a masking each) are then not made twice.
+    context: tuple[tuple[Any, ...], np.ndarray] | None = dataclasses.field(default=None,
+                                                                          repr=False)
 
 
 def _split(n: int, frac: float) -> np.ndarray:
@@ -468,7 +491,7 @@ def with_spin_headings(walk: OrientData, root: Path, model: DetectorModel,
         heading.append(labels)
         val.append(_split(len(labels), val_fraction))
     return OrientData(frames, np.concatenate(boxes), np.concatenate(heading),
-                      np.concatenate(val), walk.background)
+                      np.concatenate(val), walk.background, walk.context)
 
 
 def spin_heading_labels(root: Path, model: DetectorModel
@@ -850,16 +873,25 @@ CONTEXT = 1.5  # orientation crops are cut from cached crops this much larger
 def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
     """(N, m, m, 3) uint8 crops around every labelled box, CONTEXT times the orientation
     crop's side at the same px per crop px, masked as at inference. Masking (a median and a
-    dilation per crop) is done once here instead of for every augmented sample."""
+    dilation per crop) is done once here instead of for every augmented sample. The crops
+    are kept in ``data.context``; those already there for the same settings are reused."""
     m = round(cfg.crop * CONTEXT)
+    key = (m, cfg.crop, cfg.orient_margin, cfg.crop_pad, cfg.orient_mask and
+           data.background is not None, cfg.mask_lo, cfg.mask_hi)
     out = np.empty((len(data.boxes), m, m, 3), np.uint8)
-    for i, box in enumerate(data.boxes):
-        cu, cv_, side = crop_window(box, cfg.orient_margin, cfg.crop_pad)
+    have = 0
+    if data.context is not None and data.context[0] == key and \
+            len(data.context[1]) <= len(out):
+        have = len(data.context[1])
+        out[:have] = data.context[1]
+    for i in range(have, len(data.boxes)):
+        cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
         crop = crop_square(data.frames[i], cu, cv_, side * m / cfg.crop, m)
-        if cfg.orient_mask and data.background is not None:
+        if key[4]:
             bgc = crop_square(data.background, cu, cv_, side * m / cfg.crop, m)
             crop = mask_crop(crop, bgc, cfg)
         out[i] = crop
+    data.context = (key, out)
     return out
 
 
