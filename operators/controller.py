@@ -86,6 +86,7 @@ from relay.field import (
     clearance_map,
     drivable_at,
     make_field,
+    pixel_values,
 )
 from relay.handover import map_points
 from relay.keys import check_name
@@ -356,6 +357,8 @@ class CameraState:
     #: the mask eroded by the planning margin: it does not depend on the goal, so it is made
     #: once per mask and reused by every field and aim (None: not made yet)
     eroded: np.ndarray | None = None
+    #: (the mask it was made from, its clearance map in px), for choosing exits
+    clearance: tuple[np.ndarray, np.ndarray] | None = None
     #: the camera's foreshortening measured on cruises (1/px, relay.control.scale_along),
     #: kept across targets: a property of the view, learnt while driving
     foreshortening: collections.deque = field(
@@ -543,9 +546,14 @@ class Controller:
         ok = np.isfinite(there).all(axis=1)
         to_go = np.where(ok, ahead.values_at(np.where(ok[:, None], there, 0.0)), np.inf) / \
             np.maximum(np.nan_to_num(scale, nan=1.0), 1e-9)
-        keep = ok & np.isfinite(to_go) & drivable_at(self._eroded(state), a)
+        mask = self._eroded(state)
+        keep = ok & np.isfinite(to_go) & drivable_at(mask, a)
         if not keep.any():
             return None
+        # Only exits as clear of obstacles as an aim must be (or the clearest there are):
+        # a co-detection by a wall is where the learned mask is least to be trusted.
+        clear = pixel_values(self._clearance(state, mask), a, outside=0.0)
+        keep &= clear >= min(self.settings.aim_clearance_px, float(clear[keep].max()))
         exits = np.c_[a[keep], to_go[keep]]
         best = int(np.argmin(exits[:, 2]))
         exits[:, 2] -= exits[best, 2]
@@ -591,6 +599,13 @@ class Controller:
             return u, v
         last = int(clear_enough[-1])
         return float(pu[last]), float(pv[last])
+
+    def _clearance(self, state: CameraState, mask: np.ndarray) -> np.ndarray:
+        """Distance (px) of every pixel to the nearest obstacle or image border of ``mask``
+        (the eroded one), made once per mask."""
+        if state.clearance is None or state.clearance[0] is not mask:
+            state.clearance = (mask, clearance_map((mask > 0).astype(np.uint8)))
+        return state.clearance[1]
 
     def _eroded(self, state: CameraState) -> np.ndarray:
         """The stored mask eroded by the planning margin (made once per mask), or the mask

@@ -46,6 +46,7 @@ __all__ = [
     "clearance_map",
     "drivable_at",
     "make_field",
+    "pixel_values",
 ]
 
 Points = np.ndarray  # (N, 2) float, rows (u, v) in px
@@ -182,11 +183,17 @@ def _pixel_index(mask: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return inside, np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)
 
 
+def pixel_values(arr: np.ndarray, p: np.ndarray, outside: float = np.nan) -> np.ndarray:
+    """Per point (rows u, v px): ``arr``'s value at the pixel containing it (float), or
+    ``outside`` for a point off the image or not finite."""
+    inside, row, col = _pixel_index(arr, np.asarray(p, np.float64).reshape(-1, 2))
+    return np.where(inside, arr[row, col].astype(np.float64), outside)
+
+
 def drivable_at(mask: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Per point (rows u, v px): inside the image on a drivable (non-zero) pixel of
     ``mask`` (0/1 or 0/255), the pixel being the one containing the point."""
-    inside, row, col = _pixel_index(mask, np.asarray(p, np.float64).reshape(-1, 2))
-    return inside & (mask[row, col] > 0)
+    return pixel_values(mask, p, outside=0.0) > 0
 
 
 # ------------------------------------------------------------------------------ interface
@@ -522,6 +529,21 @@ class GeodesicField(Field):
         self._interior = cv2.erode(clean.astype(np.uint8), np.ones((4, 4), np.uint8),
                                    anchor=(1, 1)) > 0
         self._values: np.ndarray | None = None
+        # The exits the travel ends at: those where the field's value is (within a cell's
+        # travel) their own cost to go, so no cheaper way leads on through them. A robot
+        # the descent brings to one has arrived (goal_distance), as at the goal.
+        self.ends = np.zeros((0, 2))
+        if len(self.exits):
+            at = self.values_at(self.exits[:, :2])
+            self.ends = self.exits[at >= self.exits[:, 2] - s, :2]
+
+    def goal_distance(self, u: float, v: float) -> float:
+        """Straight-line image distance (px) from (u, v) to the nearest place the travel
+        ends: the goal, or an exit no cheaper way leads on through (``ends``)."""
+        d = super().goal_distance(u, v)
+        if len(self.ends):
+            d = min(d, float(np.hypot(self.ends[:, 0] - u, self.ends[:, 1] - v).min()))
+        return d
 
     def _solve(self, component: np.ndarray, s: int) -> np.ndarray | None:
         """Filled solver-grid values at ``s`` px per cell, or None if that grid loses part

@@ -680,6 +680,26 @@ def test_a_crossing_drives_to_the_exit_cheapest_on_through_the_next_camera(mask_
     assert [m.state for m in of(h.outputs, Status)][-1] == "driving"
 
 
+def test_a_crossing_leaves_out_exits_by_a_wall(tmp_path):
+    """An exit less clear of obstacles than an aim must be (``aim_clearance_px``) is not
+    driven to while clearer ones exist, however cheap its way on: the co-detection next to
+    a wall is where the learned mask is least to be trusted. With the threshold at 0 it is
+    the one chosen."""
+    wall = open_mask()
+    wall[50:60, 130:] = 0  # an obstacle 4 px above the third exit
+    save_mask(tmp_path / "7.png", wall, {"cam": "7", "prompt": [80, 20], "backend": "test"})
+    save_mask(tmp_path / "8.png", open_mask(), {"cam": "8", "prompt": [80, 20],
+                                               "backend": "test"})
+    by_wall = dataclasses.replace(crossing_goal("8", (50.0, 64.0)),
+                                  exits=((150.0, 20.0), (150.0, 100.0), (150.0, 64.0)))
+    h = make(tmp_path, cams=("7",))
+    h.send(K.goal(ROBOT), by_wall)
+    assert h.operator.target.field.goal == (150.0, 100.0)  # the cheaper of the clear two
+    h = make(tmp_path, cams=("7",), aim_clearance_px=0.0)
+    h.send(K.goal(ROBOT), by_wall)
+    assert h.operator.target.field.goal == (150.0, 64.0)
+
+
 def test_probe_settings_are_checked():
     with pytest.raises(ValueError, match="probe_speed"):
         ControllerOperatorSettings(robot=ROBOT, probe_speed=0.5)

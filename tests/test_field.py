@@ -296,6 +296,17 @@ def test_exits_with_a_cost_to_go_pull_the_path_to_the_cheapest_way_out() -> None
     # From (150, 240) the robot heads for the free exit below, not the goal nor the one above.
     path = follow(f, (150.0, 240.0))
     assert math.dist(path[-1], (100.0, 420.0)) < 6.0
+    # The travel ends at the goal and at both exits (from each, its own cost is the least
+    # way on): a robot there has arrived (goal_distance 0).
+    assert sorted(map(tuple, f.ends)) == [(100.0, 60.0), (100.0, 420.0)]
+    assert f.goal_distance(100.0, 420.0) == 0.0 and f.goal_distance(100.0, 65.0) == 5.0
+    assert f.goal_distance(600.0, 250.0) == pytest.approx(10.0)
+    # An exit whose cost is more than the way on to the goal or the other exit is passed
+    # through, not stopped at.
+    through = GeodesicField(m, goal, GeodesicSettings(clearance_weight_px=0),
+                            exits=np.array([[100.0, 60.0, 2000.0], [100.0, 420.0, 0.0]]))
+    assert [tuple(e) for e in through.ends] == [(100.0, 420.0)]
+    assert through.goal_distance(100.0, 60.0) == pytest.approx(360.0)
     with pytest.raises(FieldError, match="exits"):
         GeodesicField(m, goal, exits=np.array([[100.0, 60.0, -1.0]]))
     with pytest.raises(FieldError, match="exits"):
