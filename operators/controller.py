@@ -209,8 +209,9 @@ class ControllerOperatorSettings:
     field_cache: int = setting(8, "fields kept per camera for targets met again (count)")
     aim_clearance_px: float = setting(
         15.0, "a waypoint Goal with an aim is driven on past towards the aim up to the last "
-              "point this clear of obstacles and the image border (px; 0 = ignore aims, "
-              "drive to the waypoint)")
+              "point this clear of obstacles and the image border, and a crossing's exits "
+              "less clear are left out while others are this clear (px; 0 = ignore aims, "
+              "drive to the waypoint, and keep every exit)")
     mask_margin_px: float = setting(
         0.0, "keep the detected centre this far (px) inside the stored mask: 0 for a mask of "
              "where the robot centre may stand; for a mask of the visible floor, about the "
@@ -324,7 +325,7 @@ class Target:
     last_center: tuple[float, float] | None = None
     motion_heading: float | None = None
     through: bool = False  # a waypoint passed at cruise speed (see Goal.through)
-    best_distance: float = math.inf  # px, closest the robot has come to the target
+    best_distance: float = math.inf  # px, closest the robot has come (see _stalled)
     progress_stamp: int | None = None  # detection stamp when best_distance last shrank
     driving_since: int | None = None  # stamp since which every command drove forward
     track: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
@@ -550,10 +551,14 @@ class Controller:
         keep = ok & np.isfinite(to_go) & drivable_at(mask, a)
         if not keep.any():
             return None
-        # Only exits as clear of obstacles as an aim must be (or the clearest there are):
-        # a co-detection by a wall is where the learned mask is least to be trusted.
+        # Only exits as clear of obstacles and the image border as an aim must be (where
+        # none is, those at least half as clear as the clearest): a co-detection by a wall
+        # is where the learned mask is least to be trusted, and one by the border is a robot
+        # partly out of view.
         clear = pixel_values(self._clearance(state, mask), a, outside=0.0)
-        keep &= clear >= min(self.settings.aim_clearance_px, float(clear[keep].max()))
+        best_clear = float(clear[keep].max())
+        need = self.settings.aim_clearance_px
+        keep &= clear >= (need if best_clear >= need else 0.5 * best_clear)
         exits = np.c_[a[keep], to_go[keep]]
         best = int(np.argmin(exits[:, 2]))
         exits[:, 2] -= exits[best, 2]
@@ -776,7 +781,11 @@ class Controller:
                 det.stamp_ns, f"unreachable: robot at ({det.center[0]:.1f}, "
                               f"{det.center[1]:.1f}) cannot reach the target in {t.cam}")
         t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
-        stalled = self._stalled(t, cmd.distance_px, det.stamp_ns)
+        # On a crossing the robot may be bound for any exit it ends at, and the straight
+        # distance to the nearest can grow on the way: progress is the field's value there.
+        ends = getattr(t.field, "ends", None)
+        progress = t.field.value(*det.center) if ends is not None and len(ends) else None
+        stalled = self._stalled(t, cmd.distance_px, det.stamp_ns, progress)
         if stalled:
             return out + stalled
         t.last_cmd, t.last_cmd_stamp = (cmd.v, cmd.w), det.stamp_ns
@@ -946,14 +955,17 @@ class Controller:
         t.heading_est, t.heading_stamp = estimate, stamp_ns
         return estimate
 
-    def _stalled(self, t: Target, distance_px: float, stamp_ns: int) -> list:
+    def _stalled(self, t: Target, distance_px: float, stamp_ns: int,
+                 progress: float | None = None) -> list:
         """Fail as stuck when commanding has not brought the robot ``stall_px`` closer for
-        ``stall_s``: a blocked robot, or a false detection that no command moves."""
+        ``stall_s``: a blocked robot, or a false detection that no command moves. Closer by
+        ``progress`` (px-equivalent, lower is closer) where given, else by the distance."""
         s = self.settings
         # Near the goal the robot slows down: less progress is expected there.
         needed = min(s.stall_px, max(1.0, 0.25 * (distance_px - s.goal_radius_px)))
-        if t.progress_stamp is None or distance_px < t.best_distance - needed:
-            t.best_distance, t.progress_stamp = distance_px, stamp_ns
+        measure = distance_px if progress is None or not math.isfinite(progress) else progress
+        if t.progress_stamp is None or measure < t.best_distance - needed:
+            t.best_distance, t.progress_stamp = measure, stamp_ns
             return []
         if (distance_px <= s.near_goal_px
                 and stamp_ns - t.progress_stamp > round(s.near_goal_s * 1e9)):

@@ -534,8 +534,8 @@ class GeodesicField(Field):
         # the descent brings to one has arrived (goal_distance), as at the goal.
         self.ends = np.zeros((0, 2))
         if len(self.exits):
-            at = self.values_at(self.exits[:, :2])
-            self.ends = self.exits[at >= self.exits[:, 2] - s, :2]
+            at = self.values_at(self.exits[:, :2])  # inf: unreachable, never an end
+            self.ends = self.exits[np.isfinite(at) & (at >= self.exits[:, 2] - s), :2]
 
     def goal_distance(self, u: float, v: float) -> float:
         """Straight-line image distance (px) from (u, v) to the nearest place the travel

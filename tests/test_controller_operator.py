@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from operators.controller import Controller, ControllerOperatorSettings
+from operators.controller import Controller, ControllerOperatorSettings, Target
 from relay import config
 from relay.control import HeadingController
 from relay.drivable import save_mask
@@ -681,12 +681,12 @@ def test_a_crossing_drives_to_the_exit_cheapest_on_through_the_next_camera(mask_
 
 
 def test_a_crossing_leaves_out_exits_by_a_wall(tmp_path):
-    """An exit less clear of obstacles than an aim must be (``aim_clearance_px``) is not
-    driven to while clearer ones exist, however cheap its way on: the co-detection next to
-    a wall is where the learned mask is least to be trusted. With the threshold at 0 it is
-    the one chosen."""
+    """An exit less clear of obstacles than an aim must be (``aim_clearance_px``; where
+    none is, half as clear as the clearest) is not driven to, however cheap its way on: the
+    co-detection next to a wall is where the learned mask is least to be trusted. With the
+    threshold at 0 it is the one chosen."""
     wall = open_mask()
-    wall[50:60, 130:] = 0  # an obstacle 4 px above the third exit
+    wall[50:62, 130:] = 0  # an obstacle 3 px above the third exit
     save_mask(tmp_path / "7.png", wall, {"cam": "7", "prompt": [80, 20], "backend": "test"})
     save_mask(tmp_path / "8.png", open_mask(), {"cam": "8", "prompt": [80, 20],
                                                "backend": "test"})
@@ -698,6 +698,25 @@ def test_a_crossing_leaves_out_exits_by_a_wall(tmp_path):
     h = make(tmp_path, cams=("7",), aim_clearance_px=0.0)
     h.send(K.goal(ROBOT), by_wall)
     assert h.operator.target.field.goal == (150.0, 64.0)
+
+
+def test_progress_on_a_crossing_is_the_fields_value_not_the_nearest_exits_distance(mask_dir):
+    """Bound for a far exit past a near one, the robot's straight distance to the nearest
+    place it may end at grows for a while; its field value keeps falling, and that is the
+    progress the stall check counts. By distance alone it would have failed as stuck."""
+    h = make(mask_dir, cams=("7",), stall_s=2.0)
+    ctl, t = h.operator, None
+    for by_value in (True, False):
+        t = ctl.target = Target("7", 0.0, 0.0, "g", field=None)  # type: ignore[arg-type]
+        out = []
+        for k in range(40):  # 4 s at 10 Hz: distance 50 -> 128 px, value 400 -> 244
+            distance, value = 50.0 + 2.0 * k, 400.0 - 4.0 * k
+            out = ctl._stalled(t, distance, int((1 + 0.1 * k) * S),
+                               value if by_value else None)
+            if out:
+                break
+        assert bool(out) != by_value
+    assert of(out, Status)[-1].detail.startswith("stuck")
 
 
 def test_probe_settings_are_checked():

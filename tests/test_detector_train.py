@@ -460,19 +460,22 @@ class _NoFrames(list):
         return super().__getitem__(i)
 
 
-def test_orientation_context_reuses_the_crops_made_for_the_same_first_frames() -> None:
+@pytest.mark.parametrize("masked", [False, True])
+def test_orientation_context_reuses_the_crops_made_for_the_same_first_frames(masked) -> None:
     """The spin stage's set starts with the walk's frames: their context crops are taken
     from the walk set's cache, only the new frames' are made, and the result is what
-    making them all afresh gives. Other crop settings make them afresh."""
+    making them all afresh gives (masked on the empty scene or not). Other crop settings,
+    or other boxes under the cached crops, make them afresh."""
     walk = _dot_frames(10, np.random.default_rng(5))
     more = _dot_frames(6, np.random.default_rng(6))
-    cfg = DetectorConfig(orient_mask=False)
+    walk.background = np.full((96, 96, 3), 90, np.uint8) if masked else None
+    cfg = DetectorConfig(orient_mask=masked)
     walk_ctx = _orient_context(walk, cfg)
 
-    def both(frames, context):
-        return OrientData(frames, np.r_[walk.boxes, more.boxes],
+    def both(frames, context, boxes=None):
+        return OrientData(frames, np.r_[walk.boxes, more.boxes] if boxes is None else boxes,
                           np.r_[walk.heading, more.heading], np.zeros(16, bool),
-                          context=context)
+                          walk.background, context=context)
 
     fresh = _orient_context(both(walk.frames + more.frames, None), cfg)
     cached = both(_NoFrames(walk.frames + more.frames, 10), walk.context)
@@ -481,6 +484,10 @@ def test_orientation_context_reuses_the_crops_made_for_the_same_first_frames() -
     other = dataclasses.replace(cfg, orient_margin=cfg.orient_margin * 1.3)
     with pytest.raises(AssertionError, match="decoded again"):
         _orient_context(both(_NoFrames(walk.frames + more.frames, 10), walk.context), other)
+    moved = np.r_[walk.boxes + 1.0, more.boxes]
+    with pytest.raises(AssertionError, match="decoded again"):
+        _orient_context(both(_NoFrames(walk.frames + more.frames, 10), walk.context, moved),
+                        cfg)
 
 
 def test_photometric_noise_is_per_sample_repeatable_and_bounded() -> None:

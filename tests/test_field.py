@@ -307,6 +307,13 @@ def test_exits_with_a_cost_to_go_pull_the_path_to_the_cheapest_way_out() -> None
                             exits=np.array([[100.0, 60.0, 2000.0], [100.0, 420.0, 0.0]]))
     assert [tuple(e) for e in through.ends] == [(100.0, 420.0)]
     assert through.goal_distance(100.0, 60.0) == pytest.approx(360.0)
+    # An exit the goal's region cannot reach (beyond a wall across the room) is no end:
+    # the controller must not report arriving there.
+    split = room()
+    split[:, 300:310] = 0
+    walled = GeodesicField(split, goal, GeodesicSettings(clearance_weight_px=0),
+                           exits=np.array([[100.0, 420.0, 0.0], [500.0, 60.0, 0.0]]))
+    assert [tuple(e) for e in walled.ends] == [(500.0, 60.0)]
     with pytest.raises(FieldError, match="exits"):
         GeodesicField(m, goal, exits=np.array([[100.0, 60.0, -1.0]]))
     with pytest.raises(FieldError, match="exits"):

@@ -153,6 +153,8 @@ def photometric(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """
     b = x.shape[0]
     y = x.astype(np.float32)
+    if b == 0:
+        return y
     mean = y.mean(axis=(1, 2, 3), keepdims=True)
     contrast = rng.uniform(0.75, 1.3, (b, 1, 1, 1)).astype(np.float32)
     bright = rng.uniform(-25, 25, (b, 1, 1, 1)).astype(np.float32)
@@ -196,10 +198,11 @@ class OrientData:
     val: np.ndarray
     background: np.ndarray | None = None  # the empty scene, for masked crops
     # The context crops (:func:`_orient_context`) of the first frames, as (the settings
-    # that made them, crops): the spin stage's set starts with the walk's frames, whose
-    # crops (a JPEG decode and a masking each) are then not made twice.
-    context: tuple[tuple[Any, ...], np.ndarray] | None = dataclasses.field(default=None,
-                                                                          repr=False)
+    # that made them, the boxes they were cut at, the background, crops): the spin stage's
+    # set starts with the walk's frames, whose crops (a JPEG decode and a masking each) are
+    # then not made twice.
+    context: tuple[tuple[Any, ...], np.ndarray, np.ndarray | None, np.ndarray] | None = \
+        dataclasses.field(default=None, repr=False)
 
 
 def _split(n: int, frac: float) -> np.ndarray:
@@ -880,10 +883,13 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
            data.background is not None, cfg.mask_lo, cfg.mask_hi)
     out = np.empty((len(data.boxes), m, m, 3), np.uint8)
     have = 0
-    if data.context is not None and data.context[0] == key and \
-            len(data.context[1]) <= len(out):
-        have = len(data.context[1])
-        out[:have] = data.context[1]
+    if data.context is not None:
+        made_key, made_boxes, made_bg, made = data.context
+        n = len(made)
+        if made_key == key and made_bg is data.background and n <= len(out) and \
+                np.array_equal(made_boxes, data.boxes[:n], equal_nan=True):
+            have = n
+            out[:have] = made
     for i in range(have, len(data.boxes)):
         cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
         crop = crop_square(data.frames[i], cu, cv_, side * m / cfg.crop, m)
@@ -891,7 +897,7 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
             bgc = crop_square(data.background, cu, cv_, side * m / cfg.crop, m)
             crop = mask_crop(crop, bgc, cfg)
         out[i] = crop
-    data.context = (key, out)
+    data.context = (key, data.boxes.copy(), data.background, out)
     return out
 
 
@@ -1036,6 +1042,7 @@ def train_with_spin_headings(model: DetectorModel, root: Path, walk: OrientData,
     for half the budget. Spins at five places show every heading there, which the walk's
     few straight runs through each place do not. Nothing to do without usable spins."""
     data = with_spin_headings(walk, root, model, s.val_fraction)
+    walk.context = None  # its crops live on at the start of data's
     n_spin = len(data.heading) - len(walk.heading)
     info: dict[str, float] = {"spin_heading_frames": n_spin}
     if n_spin <= 0:
