@@ -783,8 +783,7 @@ class Controller:
         t.ref_stamp, t.ref_wall = det.stamp_ns, self.clock()
         # On a crossing the robot may be bound for any exit it ends at, and the straight
         # distance to the nearest can grow on the way: progress is the field's value there.
-        ends = getattr(t.field, "ends", None)
-        progress = t.field.value(*det.center) if ends is not None and len(ends) else None
+        progress = t.field.value(*det.center) if len(t.field.ends) else None
         stalled = self._stalled(t, cmd.distance_px, det.stamp_ns, progress)
         if stalled:
             return out + stalled

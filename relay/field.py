@@ -211,6 +211,9 @@ class Field(ABC):
         self._free = free  # HxW uint8, 1 = drivable
         self.goal: tuple[float, float] = goal
         self.clearance_px: np.ndarray = clearance_map(free)
+        #: (N, 2) u, v px: further places the travel ends at besides the goal (none here;
+        #: a geodesic field's exits, see GeodesicField)
+        self.ends: np.ndarray = np.zeros((0, 2))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -532,7 +535,6 @@ class GeodesicField(Field):
         # The exits the travel ends at: those where the field's value is (within a cell's
         # travel) their own cost to go, so no cheaper way leads on through them. A robot
         # the descent brings to one has arrived (goal_distance), as at the goal.
-        self.ends = np.zeros((0, 2))
         if len(self.exits):
             at = self.values_at(self.exits[:, :2])  # inf: unreachable, never an end
             self.ends = self.exits[np.isfinite(at) & (at >= self.exits[:, 2] - s), :2]
