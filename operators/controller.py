@@ -358,8 +358,8 @@ class CameraState:
     #: the mask eroded by the planning margin: it does not depend on the goal, so it is made
     #: once per mask and reused by every field and aim (None: not made yet)
     eroded: np.ndarray | None = None
-    #: (the mask it was made from, its clearance map in px), for choosing exits
-    clearance: tuple[np.ndarray, np.ndarray] | None = None
+    #: the eroded mask's clearance map (px), for choosing exits (None: not made yet)
+    clearance: np.ndarray | None = None
     #: the camera's foreshortening measured on cruises (1/px, relay.control.scale_along),
     #: kept across targets: a property of the view, learnt while driving
     foreshortening: collections.deque = field(
@@ -421,11 +421,11 @@ class Controller:
                 state.mask = self._query_mask(state.cam)
                 source = self.ctx.keys.info(state.cam)
         except DrivableError as exc:
-            state.mask, state.error, state.eroded = None, str(exc), None
+            state.mask, state.error, state.eroded, state.clearance = None, str(exc), None, None
             state.fields.clear()
             self.ctx.log.warning("camera %s is not controllable: %s", state.cam, exc)
             return False
-        state.error, state.eroded = "", None
+        state.error, state.eroded, state.clearance = "", None, None
         state.fields.clear()
         self.ctx.log.info("camera %s: drivable mask %dx%d loaded from %s", state.cam,
                           state.mask.shape[1], state.mask.shape[0], source)
@@ -548,14 +548,14 @@ class Controller:
         to_go = np.where(ok, ahead.values_at(np.where(ok[:, None], there, 0.0)), np.inf) / \
             np.maximum(np.nan_to_num(scale, nan=1.0), 1e-9)
         mask = self._eroded(state)
-        keep = ok & np.isfinite(to_go) & drivable_at(mask, a)
+        keep = np.isfinite(to_go) & drivable_at(mask, a)  # to_go is inf where not ok
         if not keep.any():
             return None
         # Only exits as clear of obstacles and the image border as an aim must be (where
         # none is, those at least half as clear as the clearest): a co-detection by a wall
         # is where the learned mask is least to be trusted, and one by the border is a robot
         # partly out of view.
-        clear = pixel_values(self._clearance(state, mask), a, outside=0.0)
+        clear = pixel_values(self._clearance(state), a, outside=0.0)
         best_clear = float(clear[keep].max())
         need = self.settings.aim_clearance_px
         keep &= clear >= (need if best_clear >= need else 0.5 * best_clear)
@@ -605,12 +605,12 @@ class Controller:
         last = int(clear_enough[-1])
         return float(pu[last]), float(pv[last])
 
-    def _clearance(self, state: CameraState, mask: np.ndarray) -> np.ndarray:
-        """Distance (px) of every pixel to the nearest obstacle or image border of ``mask``
-        (the eroded one), made once per mask."""
-        if state.clearance is None or state.clearance[0] is not mask:
-            state.clearance = (mask, clearance_map((mask > 0).astype(np.uint8)))
-        return state.clearance[1]
+    def _clearance(self, state: CameraState) -> np.ndarray:
+        """Distance (px) of every pixel to the nearest obstacle or image border of the
+        eroded mask, made once per mask."""
+        if state.clearance is None:
+            state.clearance = clearance_map((self._eroded(state) > 0).astype(np.uint8))
+        return state.clearance
 
     def _eroded(self, state: CameraState) -> np.ndarray:
         """The stored mask eroded by the planning margin (made once per mask), or the mask

@@ -193,7 +193,8 @@ def pixel_values(arr: np.ndarray, p: np.ndarray, outside: float = np.nan) -> np.
 def drivable_at(mask: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Per point (rows u, v px): inside the image on a drivable (non-zero) pixel of
     ``mask`` (0/1 or 0/255), the pixel being the one containing the point."""
-    return pixel_values(mask, p, outside=0.0) > 0
+    inside, row, col = _pixel_index(mask, np.asarray(p, np.float64).reshape(-1, 2))
+    return inside & (mask[row, col] > 0)  # per-frame path: no float copy as pixel_values
 
 
 # ------------------------------------------------------------------------------ interface

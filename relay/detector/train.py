@@ -879,8 +879,8 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
     dilation per crop) is done once here instead of for every augmented sample. The crops
     are kept in ``data.context``; those already there for the same settings are reused."""
     m = round(cfg.crop * CONTEXT)
-    key = (m, cfg.crop, cfg.orient_margin, cfg.crop_pad, cfg.orient_mask and
-           data.background is not None, cfg.mask_lo, cfg.mask_hi)
+    masked = cfg.orient_mask and data.background is not None
+    key = (m, cfg.crop, cfg.orient_margin, cfg.crop_pad, masked, cfg.mask_lo, cfg.mask_hi)
     out = np.empty((len(data.boxes), m, m, 3), np.uint8)
     have = 0
     if data.context is not None:
@@ -893,7 +893,7 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
     for i in range(have, len(data.boxes)):
         cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
         crop = crop_square(data.frames[i], cu, cv_, side * m / cfg.crop, m)
-        if key[4]:
+        if masked:
             bgc = crop_square(data.background, cu, cv_, side * m / cfg.crop, m)
             crop = mask_crop(crop, bgc, cfg)
         out[i] = crop
