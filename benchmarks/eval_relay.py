@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/eval_relay.py [--scenario default] [--runs 1] [--seed 0]
         [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
-        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...]
+        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--breakdown]
 
 What it measures: the relay (operators/planner.py) and the in-camera controllers
 (operators/controller.py, one per camera) driving the simulated robot through the
@@ -23,6 +23,12 @@ announce Plans, as in the experiment on the bus, where the planner relays), succ
 stopped within 5 px of the target with no collision. The human row: the shortest
 collision-free path between the destinations' floor points at the robot's limits, starting
 with the heading it arrived with (HumanBaseline.cycle_times).
+
+``--breakdown`` says where each traversal's time goes against the human's, from the robot's
+true path: its length and the human's (m), ``path`` = the extra length at top speed (s),
+``stopped`` = time spent with the robot standing or turning on the spot (below 0.02 m/s),
+and ``driving`` = the rest of the difference (slow-downs at turns, near obstacles and the
+goal, less the human's own turn and acceleration).
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import itertools
 import math
 import os
 import random
@@ -66,6 +73,7 @@ from relay.messages import CameraGraph, CmdVel, Detection, Goal, GraphUpdate, Ha
 K = Keys()
 R = "tb2"
 LATENCY_NS = 50_000_000
+STOPPED_M_S = 0.02  # --breakdown: slower than this the robot stands or turns on the spot
 SCAN_STEP_M = 0.3
 MIN_CLEARANCE_M = 0.35
 
@@ -143,8 +151,12 @@ class SimRunner:
     def __init__(self, world: World, points, graph: CameraGraph, mask_dir: Path,
                  field: str, linear_speed: float, log=print,
                  planner_overrides: dict | None = None,
-                 controller_overrides: dict | None = None) -> None:
+                 controller_overrides: dict | None = None, breakdown: bool = False) -> None:
         self.world, self.points, self.log = world, points, log
+        self.breakdown = breakdown
+        self.lost = collections.Counter()  # --breakdown: s against the human, by cause
+        #: per tick: (x m, y m, v m/s, w rad/s)
+        self.trace: list[tuple[float, float, float, float]] = []
         self.clock = lambda: world.time_ns / 1e9
         self.planner = Planner(config.load(PlannerOperatorSettings, robot=R,
                                            **(planner_overrides or {})),
@@ -199,6 +211,9 @@ class SimRunner:
             for c in due:
                 world.set_command(c.v, c.w)
             world.step(0.01)
+        if self.breakdown:
+            x, y, _th = world.robot_pose()
+            self.trace.append((x, y, *world.robot_velocity()))
 
     # --- the protocol ------------------------------------------------------------------------
     def choose_destinations(self, cycle, rng: random.Random) -> list[Destination]:
@@ -229,6 +244,7 @@ class SimRunner:
         self.publish(K.traverse(R), Goal(R, dst.cam, dst.u, dst.v, goal_id, world.time_ns))
         premove_s = time.perf_counter() - started
         first_move_ns = None
+        self.trace.clear()
         end = world.time_ns + 300_000_000_000
         final = None
         while final is None and world.time_ns < end:
@@ -259,7 +275,28 @@ class SimRunner:
                  f" px, {record.collisions} collision(s), {final.handovers} handover(s) via "
                  f"{'>'.join(final.cameras)}, pre-move {1e3 * record.premove_s:.0f} ms"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
+        if self.breakdown:
+            self.log(self.time_breakdown(leg, record.traversal_s))
         return record
+
+    def time_breakdown(self, leg: Leg, robot_s: float) -> str:
+        """Where the traversal's time went against the human's (see the module docstring):
+        from the first tick the robot moved (or turned) to the last."""
+        moving = [i for i, (_x, _y, v, w) in enumerate(self.trace)
+                  if abs(v) > 1e-3 or abs(w) > 1e-3]
+        trace = self.trace[moving[0]:moving[-1] + 1] if moving else []
+        length = sum(math.dist(a[:2], b[:2]) for a, b in itertools.pairwise(trace))
+        period = 1.0 / self.world.camera(self.world.camera_ids[0]).fps
+        stopped = period * sum(abs(v) < STOPPED_M_S for _x, _y, v, _w in trace)
+        human_s = self.human_time_s(leg.src, leg.dst)
+        assert leg.src.world is not None and leg.dst.world is not None
+        human_m = self.human.drive(leg.src.world, leg.dst.world).length_m
+        path = (length - human_m) / self.world.scenario.robot.max_linear
+        self.lost.update({"path": path, "driving": robot_s - human_s - path,
+                          "all": robot_s - human_s})
+        return (f"    {leg.label}: {robot_s:.1f} s vs human {human_s:.1f} s; "
+                f"{length:.2f} m vs {human_m:.2f} m: path {path:+.1f} s, stopped "
+                f"{stopped:.1f} s, driving {robot_s - human_s - path:+.1f} s")
 
     def human_time_s(self, src: Destination, dst: Destination) -> float:
         if self.human_row is None:
@@ -288,6 +325,9 @@ def main(argv=None) -> int:
                     help="a planner operator setting (repeatable), e.g. handover_radius_px=30")
     ap.add_argument("--controller", action="append", default=[], metavar="KEY=VALUE",
                     help="a controller operator setting (repeatable), e.g. braking_decel=0")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="per traversal: path length against the human's, time stopped "
+                         "(see above)")
     ap.add_argument("--csv")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -317,8 +357,13 @@ def main(argv=None) -> int:
         runner = SimRunner(world, points, graph, Path(tmp), args.field, speed,
                            log=lambda s: print(s, flush=True),
                            planner_overrides=planner_overrides,
-                           controller_overrides=controller_overrides)
+                           controller_overrides=controller_overrides,
+                           breakdown=args.breakdown)
         result = run_protocol(runner, cycle=args.cycle, runs=args.runs, seed=args.seed)
+        if args.breakdown:
+            lost = runner.lost
+            print(f"breakdown: {lost['all']:+.1f} s against the human: path "
+                  f"{lost['path']:+.1f} s, driving {lost['driving']:+.1f} s", flush=True)
     print()
     print(result.table_text())
     result.write(args.csv, args.json)
