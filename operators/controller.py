@@ -325,8 +325,10 @@ class Target:
     last_center: tuple[float, float] | None = None
     motion_heading: float | None = None
     through: bool = False  # a waypoint passed at cruise speed (see Goal.through)
-    best_distance: float = math.inf  # px, closest the robot has come (see _stalled)
-    progress_stamp: int | None = None  # detection stamp when best_distance last shrank
+    #: px, least distance to the target so far, or on a crossing least field value (the
+    #: measure _stalled counts progress in)
+    best_progress: float = math.inf
+    progress_stamp: int | None = None  # detection stamp when best_progress last shrank
     driving_since: int | None = None  # stamp since which every command drove forward
     track: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
     last_cmd: tuple[float, float] = (0.0, 0.0)  # (v, w) of the last steering command
@@ -963,8 +965,8 @@ class Controller:
         # Near the goal the robot slows down: less progress is expected there.
         needed = min(s.stall_px, max(1.0, 0.25 * (distance_px - s.goal_radius_px)))
         measure = distance_px if progress is None or not math.isfinite(progress) else progress
-        if t.progress_stamp is None or measure < t.best_distance - needed:
-            t.best_distance, t.progress_stamp = measure, stamp_ns
+        if t.progress_stamp is None or measure < t.best_progress - needed:
+            t.best_progress, t.progress_stamp = measure, stamp_ns
             return []
         if (distance_px <= s.near_goal_px
                 and stamp_ns - t.progress_stamp > round(s.near_goal_s * 1e9)):
