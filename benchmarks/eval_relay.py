@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/eval_relay.py [--scenario default] [--runs 1] [--seed 0]
         [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
-        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--breakdown]
+        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--graph FILE] [--masks DIR]
+        [--breakdown]
 
 What it measures: the relay (operators/planner.py) and the in-camera controllers
 (operators/controller.py, one per camera) driving the simulated robot through the
@@ -12,7 +13,11 @@ box), the drivable masks are the simulator's, and the graph is an oracle: for ev
 cameras that both see the whole robot somewhere, an edge both ways at the co-visible floor
 point farthest from obstacles (the paper's rule, on true positions), with the homography
 between the two images fitted on the co-visible points and those points as the edge's
-cluster, as the graph service does with co-detections. Everything runs in this process in
+cluster, as the graph service does with co-detections. ``--graph FILE`` uses a learned graph
+instead (an experiment's ``DIR/graph/graph.json``) and ``--masks DIR`` learned masks with
+their sidecars (``DIR/masks``; targets are then drawn inside them, as the experiment draws
+them), to tell what the learned graph and masks cost from what the learned detections do.
+Everything runs in this process in
 lockstep (the simulator's fast clock): frames of every camera each tick, commands acting
 50 ms after they are published, the same operators and messages as on the bus.
 
@@ -54,7 +59,8 @@ from edge.sim.world import World
 from operators.controller import Controller, ControllerOperatorSettings
 from operators.planner import Planner, PlannerOperatorSettings
 from relay import config
-from relay.drivable import save_mask
+from relay.camgraph import CamGraph, GraphError
+from relay.drivable import DrivableError, load_mask, save_mask
 from relay.experiment import (
     DESTINATION_CYCLE,
     Destination,
@@ -151,7 +157,8 @@ class SimRunner:
     def __init__(self, world: World, points, graph: CameraGraph, mask_dir: Path,
                  field: str, linear_speed: float, log=print,
                  planner_overrides: dict | None = None,
-                 controller_overrides: dict | None = None, breakdown: bool = False) -> None:
+                 controller_overrides: dict | None = None, breakdown: bool = False,
+                 learned_masks: Path | None = None) -> None:
         self.world, self.points, self.log = world, points, log
         self.breakdown = breakdown
         self.lost = collections.Counter()  # --breakdown: s against the human, by cause
@@ -162,9 +169,14 @@ class SimRunner:
                                            **(planner_overrides or {})),
                                clock=self.clock)
         self.harnesses = [OperatorHarness(self.planner)]
+        self.masks: dict[str, np.ndarray] = {}  # learned masks by camera (none: the truth)
         for cam in world.camera_ids:
-            save_mask(mask_dir / f"{cam}.png", world.drivable_mask(cam),
-                      {"cam": cam, "prompt": [320, 400], "backend": "truth"})
+            if learned_masks is None:
+                save_mask(mask_dir / f"{cam}.png", world.drivable_mask(cam),
+                          {"cam": cam, "prompt": [320, 400], "backend": "truth"})
+            else:  # the learned mask and its sidecar (the robot's width: the margin)
+                self.masks[cam], meta = load_mask(learned_masks / f"{cam}.png")
+                save_mask(mask_dir / f"{cam}.png", self.masks[cam], meta)
             self.harnesses.append(OperatorHarness(Controller(config.load(
                 ControllerOperatorSettings, robot=R, cam=(cam,), mask_dir=str(mask_dir),
                 field=field, linear_speed=linear_speed, wall_timeout_s=1e6,
@@ -222,9 +234,18 @@ class SimRunner:
             options = sorted(p for p in self.points if cam in p[3] and p[2] >= 0.45)
             if not options:
                 raise SystemExit(f"camera {cam} sees no free floor point")
-            x, y, _c, _cams = rng.choice(options)
-            self.world.place_robot(x, y, rng.uniform(-math.pi, math.pi))
-            u, v = self.world.truth(cam).center
+            for _attempt in range(100):
+                x, y, _c, _cams = rng.choice(options)
+                self.world.place_robot(x, y, rng.uniform(-math.pi, math.pi))
+                u, v = self.world.truth(cam).center
+                # With learned masks, a target inside this camera's mask, as the experiment
+                # chooses (the simulator's masks hold every point of ``options``).
+                mask = self.masks.get(cam)
+                if mask is None or mask[min(round(v), mask.shape[0] - 1),
+                                        min(round(u), mask.shape[1] - 1)]:
+                    break
+            else:
+                raise SystemExit(f"camera {cam}: no free floor point inside its mask")
             out.append(Destination(i, cam, float(u), float(v), (x, y)))
         self.destinations = out
         return out
@@ -325,6 +346,12 @@ def main(argv=None) -> int:
                     help="a planner operator setting (repeatable), e.g. handover_radius_px=30")
     ap.add_argument("--controller", action="append", default=[], metavar="KEY=VALUE",
                     help="a controller operator setting (repeatable), e.g. braking_decel=0")
+    ap.add_argument("--graph", metavar="FILE",
+                    help="a learned graph file (e.g. an experiment's DIR/graph/graph.json) "
+                         "instead of the oracle graph")
+    ap.add_argument("--masks", metavar="DIR", type=Path,
+                    help="learned drivable masks (e.g. an experiment's DIR/masks, <cam>.png "
+                         "with sidecars) instead of the simulator's")
     ap.add_argument("--breakdown", action="store_true",
                     help="per traversal: path length against the human's, time stopped "
                          "(see above)")
@@ -348,17 +375,32 @@ def main(argv=None) -> int:
         return 2
     t0 = time.perf_counter()
     points = scan(world)
-    graph = oracle_graph(world, points)
-    print(f"oracle graph ({time.perf_counter() - t0:.0f} s to scan): "
-          + ", ".join(sorted(f"{e.src}>{e.dst}" for e in graph.edges)), flush=True)
+    if args.graph:
+        if not Path(args.graph).is_file():
+            print(f"eval_relay: error: --graph: no file {args.graph}", file=sys.stderr)
+            return 2
+        try:
+            graph = CamGraph.load(args.graph).to_message(0)
+        except (OSError, GraphError) as exc:
+            print(f"eval_relay: error: --graph: {exc}", file=sys.stderr)
+            return 2
+        what = f"graph {args.graph}"
+    else:
+        graph = oracle_graph(world, points)
+        what = f"oracle graph ({time.perf_counter() - t0:.0f} s to scan)"
+    print(f"{what}: " + ", ".join(sorted(f"{e.src}>{e.dst}" for e in graph.edges)), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         speed = args.linear_speed or world.scenario.robot.max_linear
         print(f"controllers cruise at {speed:g} m/s, {args.field} field", flush=True)
-        runner = SimRunner(world, points, graph, Path(tmp), args.field, speed,
-                           log=lambda s: print(s, flush=True),
-                           planner_overrides=planner_overrides,
-                           controller_overrides=controller_overrides,
-                           breakdown=args.breakdown)
+        try:
+            runner = SimRunner(world, points, graph, Path(tmp), args.field, speed,
+                               log=lambda s: print(s, flush=True),
+                               planner_overrides=planner_overrides,
+                               controller_overrides=controller_overrides,
+                               breakdown=args.breakdown, learned_masks=args.masks)
+        except DrivableError as exc:
+            print(f"eval_relay: error: --masks: {exc}", file=sys.stderr)
+            return 2
         result = run_protocol(runner, cycle=args.cycle, runs=args.runs, seed=args.seed)
         if args.breakdown:
             lost = runner.lost

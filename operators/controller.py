@@ -120,6 +120,9 @@ class ControllerOperatorSettings:
         _GEODESIC.clearance_weight_px, "geodesic field: extra travel cost near obstacles, "
                                        "k in cost = 1 + k*max(0, 1/clearance - 1/cutoff) "
                                        "(px; 0 = shortest paths, larger = wider berth)")
+    clearance_cutoff_px: float = setting(
+        _GEODESIC.clearance_cutoff_px, "geodesic field: the cutoff in that cost, the clearance "
+                                       "(px) beyond which travel costs no extra")
     lost_timeout_s: float = setting(
         1.0, "fail as lost after this much message time (s, detection stamps) without a "
              "seen detection from the camera in control")
@@ -304,7 +307,8 @@ class ControllerOperatorSettings:
         """The geodesic field's settings (None for the potential field: its defaults)."""
         if self.field != "geodesic":
             return None
-        return GeodesicSettings(clearance_weight_px=self.clearance_weight_px)
+        return GeodesicSettings(clearance_weight_px=self.clearance_weight_px,
+                                clearance_cutoff_px=self.clearance_cutoff_px)
 
 
 @dataclass

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -64,6 +65,12 @@ ROBOT = "tb2"
 GRAPH_STATE_VERSION = 1
 GRAPH_WALK_MARGIN_PX = 12  # px the graph walks keep inside the learned masks (see _learn_graph)
 MASK_FRAMES = 5  # frames whose median is segmented, as `relay run drivable-setup` does
+# Frames of the mask are this far apart (s of simulated time): each its own sensor noise and
+# flicker, as a live camera's are, so that their median suppresses the noise (five renders
+# of one instant are one frame five times, and cost some cameras 20-35 % false floor).
+MASK_FRAME_GAP_S = 0.1
+# Stored with each mask: a cached mask made another way (before MASK_FRAME_GAP_S) is redone.
+MASK_RECIPE = 2
 TARGET_CLEARANCE_M = 0.45  # destinations this far from obstacles (eval_relay's choice)
 TARGET_MARGIN_PX = 40.0  # and the whole robot this far inside the image
 SETTLE_S = 1.0  # sim time watched after the outcome (the last stop acts) before scoring
@@ -242,16 +249,22 @@ def make_masks(s: Settings, world: Any, cameras: Sequence[str],
         with contextlib.suppress(DrivableError):
             _mask, meta = load_mask(path)
             if (meta.get("cam"), meta.get("prompt"), meta.get("scenario"),
-                    meta.get("robot_width")) == (cam, prompt, s.scenario, robot_width):
+                    meta.get("robot_width"), meta.get("recipe")) == (
+                        cam, prompt, s.scenario, robot_width, MASK_RECIPE):
                 continue
         hide_robot(world, cam)
-        frames = [world.render(cam) for _ in range(MASK_FRAMES)]
+        world.set_command(0.0, 0.0)
+        frames = []
+        for _ in range(MASK_FRAMES):
+            frames.append(world.render(cam))
+            world.step(MASK_FRAME_GAP_S)  # the robot stands (hidden); new noise and flicker
         try:
             floor = segment_drivable(frames, prompt)
         except DrivableError as exc:
             raise RunError(f"drivable mask of camera {cam}: {exc}") from None
         save_mask(path, floor, {"cam": cam, "prompt": prompt, "backend": "region-grow",
-                                "scenario": s.scenario, "robot_width": robot_width})
+                                "scenario": s.scenario, "robot_width": robot_width,
+                                "recipe": MASK_RECIPE})
         say(f"camera {cam}: drivable mask {path} ({100 * np.count_nonzero(floor) / floor.size:.0f}"
             " % of the image)")
 
@@ -303,6 +316,9 @@ class Watch:
         self.moves: list[tuple[float, Any]] = []  # (wall arrival, moving CmdVel)
         self.truth: Any = None
         self.collisions = 0
+        # (stamp ns, x m, y m) of every truth: the robot's true path, logged per traversal
+        # against the human's (scoring only, as the rest of the truth here)
+        self.poses: list[tuple[int, float, float]] = []
 
     def on_status(self, status: Any, wall: float | None = None) -> None:
         with self.cond:
@@ -319,6 +335,7 @@ class Watch:
     def on_truth(self, truth: Any) -> None:
         with self.cond:
             self.truth = truth
+            self.poses.append((truth.stamp_ns, truth.pose[0], truth.pose[1]))
             self.cond.notify_all()
 
     def on_collision(self) -> None:
@@ -329,6 +346,12 @@ class Watch:
     def wait(self, predicate: Callable[[], Any], timeout_s: float) -> Any:
         with self.cond:
             return self.cond.wait_for(predicate, timeout_s)
+
+    def path_m(self, start_ns: int, end_ns: int) -> float:
+        """Length (m) of the robot's true path between two stamps."""
+        with self.cond:
+            pts = [(x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
+        return sum(math.dist(a, b) for a, b in itertools.pairwise(pts))
 
     def outcome(self, goal_id: str) -> Any:
         for st in self.statuses:
@@ -497,6 +520,12 @@ class BusRunner:
                  f"{final.handovers} handover(s), pre-move {1e3 * record.premove_s:.0f} ms "
                  f"(first move {1e3 * record.first_move_s:.0f} ms)"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
+        if leg.src.world is not None and leg.dst.world is not None:
+            human_m = self.human.drive(leg.src.world, leg.dst.world).length_m
+            robot_m = w.path_m(first_ns, end_ns)
+            self.log(f"    true path {robot_m:.2f} m vs the human's {human_m:.2f} m "
+                     f"({(robot_m - human_m) / self.world.scenario.robot.max_linear:+.1f} s "
+                     f"at top speed)")
         if final.state != "succeeded":
             with w.cond:
                 trail = [st for st in w.statuses

@@ -652,6 +652,25 @@ def test_clearance_weight_reaches_the_field_and_is_checked(mask_dir):
         ControllerOperatorSettings(robot=ROBOT, clearance_weight_px=-1.0)
 
 
+def test_clearance_cutoff_reaches_the_field_and_is_checked(mask_dir):
+    """--clearance-cutoff-px bounds where the extra cost near obstacles applies: with a
+    small cutoff a pixel 4 px from the wall still costs extra, one 20 px away no longer
+    does (its value is the straight distance) while the default cutoff (40 px) charges it;
+    a cutoff of 1 px or less is refused."""
+    values = {}
+    for cut in (10.0, 40.0):
+        h = make(mask_dir, clearance_cutoff_px=cut)
+        h.send(K.goal(ROBOT), goal("7", 60.0, 10.0))
+        fld = h.operator.target.field
+        assert fld.settings.clearance_cutoff_px == cut
+        values[cut] = fld.value(24.0, 100.0)  # 20 px from the left wall
+    straight = math.dist((24.0, 100.0), (60.0, 10.0))
+    assert values[10.0] == pytest.approx(straight, rel=0.03)
+    assert values[40.0] > 1.03 * values[10.0]
+    with pytest.raises(ValueError, match="clearance_cutoff_px"):
+        ControllerOperatorSettings(robot=ROBOT, clearance_cutoff_px=0.5)
+
+
 def crossing_goal(next_cam, next_target):
     """A handover step in camera 7 into ``next_cam``, whose image continues 7's 100 px to the
     right (u there = u in 7 - 100), with two exits on 7's right: (150, 20) and (150, 100)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import random
@@ -12,10 +13,13 @@ import pytest
 from edge.sim.scenario import load_scenario
 from edge.sim.world import World
 from edge.sim_node import resolve_scenario
+from relay.detector.collect import save_chunk
+from relay.drivable import load_mask, save_mask
 from relay.experiment import Destination, Leg, run_protocol
 from relay.experiment_run import (
     BusRunner,
     RunError,
+    Settings,
     Stack,
     Watch,
     attach,
@@ -23,6 +27,7 @@ from relay.experiment_run import (
     default_cycle,
     graph_complete,
     join_pass_through,
+    make_masks,
 )
 from relay.fakebus import FakeBus
 from relay.keys import Keys
@@ -268,3 +273,54 @@ def test_detector_shards_deal_every_camera_once():
                                                                   ["4", "6", "8"]]
     assert detector_shards(["a", "b"], 4) == [["a"], ["b"]]
     assert detector_shards(["a", "b", "c"], 0) == [["a", "b", "c"]]
+
+
+def test_masks_are_segmented_from_distinct_frames_and_redone_when_made_another_way(
+        two_rooms, tmp_path, monkeypatch):
+    import relay.drivable
+
+    cam = two_rooms.camera_ids[0]
+    # Spins with boxes along two image rows: the robot's width per row goes in the sidecar.
+    centers = np.array([[300.0, 200.0], [320.0, 400.0]])
+    boxes = np.array([[290.0, 190.0, 310.0, 210.0], [300.0, 380.0, 340.0, 420.0]])
+    save_chunk(tmp_path / "data" / cam / "spins_000.npz", jpeg=np.zeros(0, np.uint8),
+               jpeg_off=np.zeros(3, np.int64), stamp_ns=np.arange(2), boxes=boxes,
+               centers=centers)
+    calls = []
+
+    def segment(frames, prompt, *_a, **_k):
+        calls.append(frames)
+        out = np.zeros(frames[0].shape[:2], np.uint8)
+        out[200:, :] = 255
+        return out
+
+    monkeypatch.setattr(relay.drivable, "segment_drivable", segment)
+    s = Settings(scenario="two_rooms", dir=tmp_path)
+    # A mask cached by the old recipe (every frame one render of one instant): redone.
+    path = tmp_path / "masks" / f"{cam}.png"
+    spec = two_rooms.scenario.camera(cam)
+    save_mask(path, np.full((480, 640), 255, np.uint8),
+              {"cam": cam, "prompt": [float(spec.prompt[0]), float(spec.prompt[1])],
+               "scenario": "two_rooms", "robot_width": [0.0, 0.05]})  # all but the recipe
+    make_masks(s, two_rooms, [cam], lambda _m: None)
+    assert len(calls) == 1
+    frames = calls[0]
+    assert len(frames) == 5
+    # Each frame its own noise, as a live camera's: a median of copies suppresses nothing.
+    assert all((a != b).any() for a, b in itertools.pairwise(frames))
+    assert not two_rooms.truth(cam).visible  # segmented with the robot out of view
+    mask, meta = load_mask(path)
+    assert (mask[:200] == 0).all() and (mask[200:] == 255).all()
+    assert meta["robot_width"] == pytest.approx([0.0, 0.05], abs=1e-3)
+    # Made this way and still valid: kept, not segmented again.
+    make_masks(s, two_rooms, [cam], lambda _m: None)
+    assert len(calls) == 1
+
+
+def test_watch_measures_the_true_path_between_two_stamps():
+    watch = Watch()
+    for i, (x, y) in enumerate([(0.0, 0.0), (3.0, 4.0), (3.0, 5.0), (9.0, 5.0)]):
+        watch.on_truth(SimTruth(R, (i + 1) * 100, (x, y, 0.0), (0.0, 0.0)))
+    assert watch.path_m(100, 400) == pytest.approx(5.0 + 1.0 + 6.0)
+    assert watch.path_m(150, 350) == pytest.approx(1.0)  # only truths inside the span
+    assert watch.path_m(500, 600) == 0.0
