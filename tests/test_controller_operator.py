@@ -635,15 +635,20 @@ def test_an_estimate_that_does_not_follow_the_commanded_turn_is_steered_past(mas
     assert math.dist((u, v), (40, 100)) < 5
 
 
+def field_towards(mask_dir, target, **settings):
+    """The field a controller of camera 7 with ``settings`` builds for a goal at ``target``."""
+    h = make(mask_dir, **settings)
+    h.send(K.goal(ROBOT), goal("7", *target))
+    return h.operator.target.field
+
+
 def test_clearance_weight_reaches_the_field_and_is_checked(mask_dir):
     """--clearance-weight-px sets the geodesic field's extra cost near obstacles: 0 gives
     shortest paths (the value at a pixel is its straight distance where the way is free),
     the default a costlier way along the wall; a negative weight is refused."""
     values = {}
     for k in (0.0, 6.0):
-        h = make(mask_dir, clearance_weight_px=k)
-        h.send(K.goal(ROBOT), goal("7", 60.0, 10.0))
-        fld = h.operator.target.field
+        fld = field_towards(mask_dir, (60.0, 10.0), clearance_weight_px=k)
         assert fld.settings.clearance_weight_px == k
         values[k] = fld.value(8.0, 100.0)  # 4 px from the left wall, all the way up
     assert values[0.0] == pytest.approx(math.dist((8.0, 100.0), (60.0, 10.0)), rel=0.03)
@@ -659,9 +664,7 @@ def test_clearance_cutoff_reaches_the_field_and_is_checked(mask_dir):
     a cutoff of 1 px or less is refused."""
     values = {}
     for cut in (10.0, 40.0):
-        h = make(mask_dir, clearance_cutoff_px=cut)
-        h.send(K.goal(ROBOT), goal("7", 60.0, 10.0))
-        fld = h.operator.target.field
+        fld = field_towards(mask_dir, (60.0, 10.0), clearance_cutoff_px=cut)
         assert fld.settings.clearance_cutoff_px == cut
         values[cut] = fld.value(24.0, 100.0)  # 20 px from the left wall
     straight = math.dist((24.0, 100.0), (60.0, 10.0))
