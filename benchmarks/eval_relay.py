@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import itertools
 import math
 import os
 import random
@@ -69,6 +68,7 @@ from relay.experiment import (
     run_protocol,
 )
 from relay.fakebus import OperatorHarness
+from relay.field import drivable_at
 from relay.handover import fit_homography, invert_homography
 from relay.human_baseline import HumanBaseline
 from relay.install import InstallError, apply_overrides
@@ -241,8 +241,7 @@ class SimRunner:
                 # With learned masks, a target inside this camera's mask, as the experiment
                 # chooses (the simulator's masks hold every point of ``options``).
                 mask = self.masks.get(cam)
-                if mask is None or mask[min(round(v), mask.shape[0] - 1),
-                                        min(round(u), mask.shape[1] - 1)]:
+                if mask is None or drivable_at(mask, np.array([u, v]))[0]:
                     break
             else:
                 raise SystemExit(f"camera {cam}: no free floor point inside its mask")
@@ -306,13 +305,11 @@ class SimRunner:
         moving = [i for i, (_x, _y, v, w) in enumerate(self.trace)
                   if abs(v) > 1e-3 or abs(w) > 1e-3]
         trace = self.trace[moving[0]:moving[-1] + 1] if moving else []
-        length = sum(math.dist(a[:2], b[:2]) for a, b in itertools.pairwise(trace))
         period = 1.0 / self.world.camera(self.world.camera_ids[0]).fps
         stopped = period * sum(abs(v) < STOPPED_M_S for _x, _y, v, _w in trace)
         human_s = self.human_time_s(leg.src, leg.dst)
         assert leg.src.world is not None and leg.dst.world is not None
-        human_m = self.human.drive(leg.src.world, leg.dst.world).length_m
-        path = (length - human_m) / self.world.scenario.robot.max_linear
+        length, human_m, path = self.human.path_gap(leg.src.world, leg.dst.world, trace)
         self.lost.update({"path": path, "driving": robot_s - human_s - path,
                           "all": robot_s - human_s})
         return (f"    {leg.label}: {robot_s:.1f} s vs human {human_s:.1f} s; "

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import json
 import math
 import os
@@ -347,11 +346,10 @@ class Watch:
         with self.cond:
             return self.cond.wait_for(predicate, timeout_s)
 
-    def path_m(self, start_ns: int, end_ns: int) -> float:
-        """Length (m) of the robot's true path between two stamps."""
+    def path(self, start_ns: int, end_ns: int) -> list[tuple[float, float]]:
+        """The robot's true positions (x, y m) between two stamps."""
         with self.cond:
-            pts = [(x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
-        return sum(math.dist(a, b) for a, b in itertools.pairwise(pts))
+            return [(x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
 
     def outcome(self, goal_id: str) -> Any:
         for st in self.statuses:
@@ -521,11 +519,10 @@ class BusRunner:
                  f"(first move {1e3 * record.first_move_s:.0f} ms)"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
         if leg.src.world is not None and leg.dst.world is not None:
-            human_m = self.human.drive(leg.src.world, leg.dst.world).length_m
-            robot_m = w.path_m(first_ns, end_ns)
+            robot_m, human_m, extra_s = self.human.path_gap(leg.src.world, leg.dst.world,
+                                                            w.path(first_ns, end_ns))
             self.log(f"    true path {robot_m:.2f} m vs the human's {human_m:.2f} m "
-                     f"({(robot_m - human_m) / self.world.scenario.robot.max_linear:+.1f} s "
-                     f"at top speed)")
+                     f"({extra_s:+.1f} s at top speed)")
         if final.state != "succeeded":
             with w.cond:
                 trail = [st for st in w.statuses

@@ -309,6 +309,15 @@ class HumanBaseline:
             heading = math.atan2(nxt[1] - start[1], nxt[0] - start[0])
         return human_drive(self.plan, (start[0], start[1], heading), goal, self.robot)
 
+    def path_gap(self, start: Point, goal: Point,
+                 robot_path: Sequence[Sequence[float]]) -> tuple[float, float, float]:
+        """A robot's true path (rows x, y m) against the shortest one between its ends'
+        destinations: (its length m, the shortest path's m, the difference in s at the
+        robot's top speed)."""
+        robot_m = sum(math.dist(a[:2], b[:2]) for a, b in itertools.pairwise(robot_path))
+        human_m = self.plan.shortest_path(start, goal)[0]
+        return robot_m, human_m, (robot_m - human_m) / self.robot.max_linear
+
     def time_s(self, src, dst) -> float:
         """One traversal, starting faced along its first leg (no initial turn)."""
         for d in (src, dst):

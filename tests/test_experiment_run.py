@@ -30,6 +30,7 @@ from relay.experiment_run import (
     make_masks,
 )
 from relay.fakebus import FakeBus
+from relay.human_baseline import HumanBaseline
 from relay.keys import Keys
 from relay.messages import (
     CameraGraph,
@@ -317,10 +318,22 @@ def test_masks_are_segmented_from_distinct_frames_and_redone_when_made_another_w
     assert len(calls) == 1
 
 
-def test_watch_measures_the_true_path_between_two_stamps():
+def test_watch_measures_the_true_path_between_two_stamps(two_rooms):
     watch = Watch()
     for i, (x, y) in enumerate([(0.0, 0.0), (3.0, 4.0), (3.0, 5.0), (9.0, 5.0)]):
         watch.on_truth(SimTruth(R, (i + 1) * 100, (x, y, 0.0), (0.0, 0.0)))
-    assert watch.path_m(100, 400) == pytest.approx(5.0 + 1.0 + 6.0)
-    assert watch.path_m(150, 350) == pytest.approx(1.0)  # only truths inside the span
-    assert watch.path_m(500, 600) == 0.0
+
+    free = two_rooms.robot_pose()[:2]  # ends for the human's path (its length is not checked)
+
+    def path_m(start_ns, end_ns):
+        return HumanBaseline(two_rooms.scenario).path_gap(
+            free, free, watch.path(start_ns, end_ns))[0]
+
+    assert path_m(100, 400) == pytest.approx(5.0 + 1.0 + 6.0)
+    assert path_m(150, 350) == pytest.approx(1.0)  # only truths inside the span
+    assert path_m(500, 600) == 0.0
+    # Against a human who need not move: the whole path is extra, at the robot's top speed.
+    _robot_m, human_m, extra_s = HumanBaseline(two_rooms.scenario).path_gap(
+        free, free, watch.path(100, 400))
+    assert human_m == 0.0
+    assert extra_s == pytest.approx(12.0 / two_rooms.scenario.robot.max_linear)
