@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/eval_relay.py [--scenario default] [--runs 1] [--seed 0]
         [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
-        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--graph FILE] [--masks DIR]
-        [--breakdown]
+        [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--graph FILE]
+        [--masks DIR | --centre-masks] [--target-masks DIR] [--breakdown]
 
 What it measures: the relay (operators/planner.py) and the in-camera controllers
 (operators/controller.py, one per camera) driving the simulated robot through the
@@ -17,6 +17,10 @@ cluster, as the graph service does with co-detections. ``--graph FILE`` uses a l
 instead (an experiment's ``DIR/graph/graph.json``) and ``--masks DIR`` learned masks with
 their sidecars (``DIR/masks``; targets are then drawn inside them, as the experiment draws
 them), to tell what the learned graph and masks cost from what the learned detections do.
+``--centre-masks`` plans instead on the simulator's centre regions (``World.centre_region``:
+where the detected centre can be, the best a planning mask could be) with no margin, and
+``--target-masks DIR`` draws the targets inside other masks than those planned on, so that
+two sets of masks are compared on the same targets.
 Everything runs in this process in
 lockstep (the simulator's fast clock): frames of every camera each tick, commands acting
 50 ms after they are published, the same operators and messages as on the bus.
@@ -158,7 +162,8 @@ class SimRunner:
                  field: str, linear_speed: float, log=print,
                  planner_overrides: dict | None = None,
                  controller_overrides: dict | None = None, breakdown: bool = False,
-                 learned_masks: Path | None = None) -> None:
+                 learned_masks: Path | None = None, centre_masks: bool = False,
+                 target_masks: Path | None = None) -> None:
         self.world, self.points, self.log = world, points, log
         self.breakdown = breakdown
         self.lost = collections.Counter()  # --breakdown: s against the human, by cause
@@ -169,14 +174,18 @@ class SimRunner:
                                            **(planner_overrides or {})),
                                clock=self.clock)
         self.harnesses = [OperatorHarness(self.planner)]
-        self.masks: dict[str, np.ndarray] = {}  # learned masks by camera (none: the truth)
+        #: masks the targets are drawn inside, by camera (none: the simulator's truth)
+        self.masks: dict[str, np.ndarray] = {}
         for cam in world.camera_ids:
             if learned_masks is None:
-                save_mask(mask_dir / f"{cam}.png", world.drivable_mask(cam),
+                truth = world.centre_region(cam) if centre_masks else world.drivable_mask(cam)
+                save_mask(mask_dir / f"{cam}.png", truth,
                           {"cam": cam, "prompt": [320, 400], "backend": "truth"})
             else:  # the learned mask and its sidecar (the robot's width: the margin)
                 self.masks[cam], meta = load_mask(learned_masks / f"{cam}.png")
                 save_mask(mask_dir / f"{cam}.png", self.masks[cam], meta)
+            if target_masks is not None:
+                self.masks[cam] = load_mask(target_masks / f"{cam}.png")[0]
             self.harnesses.append(OperatorHarness(Controller(config.load(
                 ControllerOperatorSettings, robot=R, cam=(cam,), mask_dir=str(mask_dir),
                 field=field, linear_speed=linear_speed, wall_timeout_s=1e6,
@@ -346,9 +355,16 @@ def main(argv=None) -> int:
     ap.add_argument("--graph", metavar="FILE",
                     help="a learned graph file (e.g. an experiment's DIR/graph/graph.json) "
                          "instead of the oracle graph")
-    ap.add_argument("--masks", metavar="DIR", type=Path,
-                    help="learned drivable masks (e.g. an experiment's DIR/masks, <cam>.png "
-                         "with sidecars) instead of the simulator's")
+    masks = ap.add_mutually_exclusive_group()
+    masks.add_argument("--masks", metavar="DIR", type=Path,
+                       help="learned drivable masks (e.g. an experiment's DIR/masks, <cam>.png "
+                            "with sidecars) instead of the simulator's")
+    masks.add_argument("--centre-masks", action="store_true",
+                       help="plan on the simulator's centre regions (where the detected "
+                            "centre can be) instead of its floor-point drivable masks")
+    ap.add_argument("--target-masks", metavar="DIR", type=Path,
+                    help="draw the targets inside these masks (<cam>.png) instead of those "
+                         "planned on")
     ap.add_argument("--breakdown", action="store_true",
                     help="per traversal: path length against the human's, time stopped "
                          "(see above)")
@@ -394,9 +410,11 @@ def main(argv=None) -> int:
                                log=lambda s: print(s, flush=True),
                                planner_overrides=planner_overrides,
                                controller_overrides=controller_overrides,
-                               breakdown=args.breakdown, learned_masks=args.masks)
+                               breakdown=args.breakdown, learned_masks=args.masks,
+                               centre_masks=args.centre_masks,
+                               target_masks=args.target_masks)
         except DrivableError as exc:
-            print(f"eval_relay: error: --masks: {exc}", file=sys.stderr)
+            print(f"eval_relay: error: masks: {exc}", file=sys.stderr)
             return 2
         result = run_protocol(runner, cycle=args.cycle, runs=args.runs, seed=args.seed)
         if args.breakdown:

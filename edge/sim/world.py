@@ -258,6 +258,32 @@ class World:
         iy, ix = self.floor_map.index(view.points[..., 0], view.points[..., 1])
         return np.where(floor & self._reachable()[iy, ix], 255, 0).astype(np.uint8)
 
+    def centre_region(self, cam_id: str) -> np.ndarray:
+        """uint8 HxW, 255 where the robot's *detected centre* (``RobotTruth.center``, the
+        base centre at the top of the base) can be seen with the robot standing clear of
+        walls and furniture and connected to the start (scoring only).
+
+        This is what a controller's planning mask would ideally be. It differs from
+        :meth:`drivable_mask`, which is in floor points: the centre is ``base_height``
+        above the floor, so in the image it lies above the floor point under it, over the
+        foot of a far wall when the robot stands against it. A pixel belongs when its ray
+        meets the plane at ``base_height`` over a reachable floor cell before it meets the
+        static scene (not behind a wall or furniture)."""
+        cam = self._cams[cam_id]
+        view = self.static_view(cam_id)
+        h, w = view.surface.shape
+        uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+        rays = cam.pixel_rays(uu, vv)
+        down = rays[..., 2] < -1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(down, (self.scenario.robot.base_height - cam.center[2]) /
+                         np.where(down, rays[..., 2], -1.0), np.inf)
+        p = cam.center + t[..., None] * rays
+        before_scene = down & (t <= view.depth + 0.02)
+        iy, ix = self.floor_map.index(np.where(down, p[..., 0], 0.0),
+                                      np.where(down, p[..., 1], 0.0))
+        return np.where(before_scene & self._reachable()[iy, ix], 255, 0).astype(np.uint8)
+
     def floor_mask(self, cam_id: str) -> np.ndarray:
         """uint8 HxW, 255 where the pixel shows floor connected to the robot's start through
         obstacle-free floor, *not* eroded by the robot radius.

@@ -104,6 +104,32 @@ def test_static_maps_and_floor_lookups(default_world):
     assert w.floor_of("4", float(fu[0]), float(fv[0])) is None
 
 
+@pytest.mark.parametrize("cam", ["4", "8"])
+def test_centre_region_holds_the_truth_centres_of_reachable_poses(default_world, cam):
+    w = default_world
+    region = w.centre_region(cam) > 0
+    assert region.dtype == bool and region.any()
+    rng = np.random.default_rng(3)
+    pts = w.viewable_positions(cam)
+    placed = inside = 0
+    for x, y in pts[rng.choice(len(pts), 40, replace=False)]:
+        try:
+            w.place_robot(float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
+        except ValueError:
+            continue  # the physics keeps a little more clearance than the floor map
+        u, v = w.truth(cam).center
+        placed += 1
+        inside += bool(region[round(v), round(u)])
+    assert placed >= 30 and inside == placed
+    view = w.static_view(cam)
+    # Never on furniture seen from the camera (the centre would be behind it) nor on the
+    # ceiling; and the centre stands above its floor point: over the foot of far walls,
+    # so the region reaches pixels that show wall, which the floor-point mask never does.
+    assert not region[view.surface == FURNITURE].any()
+    assert region[view.surface == WALL].any()
+    assert not (w.drivable_mask(cam)[view.surface == WALL] > 0).any()
+
+
 def test_noise_flicker_and_jpeg(default_world):
     w = default_world
     clean = w.render_clean("7").astype(float)
