@@ -268,7 +268,8 @@ class World:
         above the floor, so in the image it lies above the floor point under it, over the
         foot of a far wall when the robot stands against it. A pixel belongs when its ray
         meets the plane at ``base_height`` over a reachable floor cell before it meets the
-        static scene (not behind a wall or furniture)."""
+        static scene (not behind a wall or furniture), and the floor point under it is in
+        view as well."""
         cam = self._cams[cam_id]
         view = self.static_view(cam_id)
         h, w = view.surface.shape
@@ -280,9 +281,20 @@ class World:
                          np.where(down, rays[..., 2], -1.0), np.inf)
         p = cam.center + t[..., None] * rays
         before_scene = down & (t <= view.depth + 0.02)
-        iy, ix = self.floor_map.index(np.where(down, p[..., 0], 0.0),
-                                      np.where(down, p[..., 1], 0.0))
-        return np.where(before_scene & self._reachable()[iy, ix], 255, 0).astype(np.uint8)
+        px, py = np.where(down, p[..., 0], 0.0), np.where(down, p[..., 1], 0.0)
+        iy, ix = self.floor_map.index(px, py)
+        region = before_scene & self._reachable()[iy, ix]
+        # The floor point under the centre must be in view too: a robot hidden to its top
+        # behind a wall's edge or a shelf nearer the camera is not one to plan with.
+        vs, us = np.nonzero(region)
+        foot = np.stack([px[vs, us], py[vs, us], np.zeros(len(us))], axis=1)
+        uv, depth = cam.project(foot)
+        col, row = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        ok = (depth > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        dist = np.linalg.norm(foot - cam.center, axis=1)
+        ok[ok] &= dist[ok] <= view.depth[row[ok], col[ok]] + 0.05
+        region[vs[~ok], us[~ok]] = False
+        return np.where(region, 255, 0).astype(np.uint8)
 
     def floor_mask(self, cam_id: str) -> np.ndarray:
         """uint8 HxW, 255 where the pixel shows floor connected to the robot's start through

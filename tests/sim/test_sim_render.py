@@ -73,9 +73,14 @@ def test_robot_behind_furniture_is_not_visible(make_room):
     assert not t.visible and t.visible_fraction < 0.05
     assert w.pixel_of("c", 6.0, 3.0) is None
     assert w.pixel_of("c", 6.0, 3.0, occluded_ok=True) is not None
+    region = w.centre_region("c") > 0
+    u, v = t.center
+    assert not region[round(v), round(u)]  # its centre is behind the box: not to plan on
     w.place_robot(6.0, 1.2, 0.0)
     t = w.truth("c")
     assert t.visible and t.visible_fraction > 0.95
+    u, v = t.center
+    assert region[round(v), round(u)]
 
 
 def test_robot_at_image_border_is_partly_visible(make_room):
