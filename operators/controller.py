@@ -222,7 +222,7 @@ class ControllerOperatorSettings:
              "centre and the floor point under it")
 
     robot_margin_share: float = setting(
-        0.5, "keep the detected centre this share of the robot's half-width (at its image "
+        0.3, "keep the detected centre this share of the robot's half-width (at its image "
              "row, from the mask sidecar's robot_width, measured on the install's spins) plus "
              "robot_margin_extra_px inside the mask, except near the goal; 0 = off")
     robot_margin_extra_px: float = setting(3.0, "added to the robot-width margin (px)")
