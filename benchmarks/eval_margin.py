@@ -43,7 +43,7 @@ def planning_region(mask: np.ndarray, width: RobotWidth | None, share: float,
     ``share`` of the robot's half-width plus ``extra_px`` (the mask itself at share 0)."""
     if width is None or share <= 0:
         return mask > 0
-    return erode_for_robot(mask, RobotWidth(share * width.a, share * width.b), extra_px) > 0
+    return erode_for_robot(mask, width.scaled(share), extra_px) > 0
 
 
 def in_view(shape: tuple[int, int], width: RobotWidth | None) -> np.ndarray:

@@ -642,7 +642,7 @@ class Controller:
         s, w = self.settings, state.robot_width
         if w is None or s.robot_margin_share <= 0:
             return None
-        return RobotWidth(s.robot_margin_share * w.a, s.robot_margin_share * w.b)
+        return w.scaled(s.robot_margin_share)
 
     def _margin_px(self, state: CameraState, v: float) -> float:
         """The margin the planning mask keeps at image row ``v`` (px; 0 without one)."""

@@ -481,6 +481,10 @@ class RobotWidth:
     def at(self, v: np.ndarray | float) -> np.ndarray | float:
         return np.maximum(self.a + self.b * np.asarray(v, np.float64), 0.0)
 
+    def scaled(self, share: float) -> RobotWidth:
+        """``share`` of this width at every row (a planning margin's)."""
+        return RobotWidth(share * self.a, share * self.b)
+
     @classmethod
     def fit(cls, centers: np.ndarray, boxes: np.ndarray) -> RobotWidth:
         """Least-squares line through (centre row, box half-width) of labelled boxes, e.g.

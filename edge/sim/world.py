@@ -275,13 +275,12 @@ class World:
         h, w = view.surface.shape
         uu, vv = np.meshgrid(np.arange(w), np.arange(h))
         rays = cam.pixel_rays(uu, vv)
-        down = rays[..., 2] < -1e-9
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(down, (self.scenario.robot.base_height - cam.center[2]) /
-                         np.where(down, rays[..., 2], -1.0), np.inf)
+        down = rays[..., 2] < -1e-9  # only rays going down meet the plane (t: 0 elsewhere)
+        t = (self.scenario.robot.base_height - cam.center[2]) / np.where(down, rays[..., 2], -1.0)
+        t = np.where(down, t, 0.0)
         p = cam.center + t[..., None] * rays
         before_scene = down & (t <= view.depth + 0.02)
-        px, py = np.where(down, p[..., 0], 0.0), np.where(down, p[..., 1], 0.0)
+        px, py = p[..., 0], p[..., 1]
         iy, ix = self.floor_map.index(px, py)
         region = before_scene & self._reachable()[iy, ix]
         # The floor point under the centre must be in view too: a robot hidden to its top
