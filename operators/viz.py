@@ -433,8 +433,8 @@ class Viz:
         for state in self.cams.values():
             if state.target is not None and state.cam not in targets:
                 state.target, state.drawn_field = None, None
-                self.recorder.clear(stamp_ns, draw.cam_path(state.cam, "target"))
-                self.recorder.clear(stamp_ns, draw.cam_path(state.cam, "field"))
+                self.recorder.clear_target(state.cam, stamp_ns)
+                self.recorder.clear_field(state.cam, stamp_ns)
         for cam, (uv, label) in targets.items():
             if not self._shown(cam):
                 continue
@@ -459,7 +459,7 @@ class Viz:
         except FieldError as exc:
             self._warn(f"camera {state.cam}: no field to draw for target "
                        f"({state.target[0]:.0f}, {state.target[1]:.0f}): {exc}", stamp_ns)
-            self.recorder.clear(stamp_ns, draw.cam_path(state.cam, "field"))
+            self.recorder.clear_field(state.cam, stamp_ns)
             return
         origins, vectors = draw.arrow_grid(fld, self.settings.arrow_step_px)
         self.recorder.field(state.cam, stamp_ns, draw.field_classes(fld.values, fld.free),

@@ -516,7 +516,7 @@ class Recorder:
         self.at(stamp_ns, seq)
         robot = cam_path(cam, "robot")
         if bbox is None or center is None:
-            self.log(robot, rr.Clear(recursive=True))
+            self._clear_flat(robot, ("box", "centre", "heading"))
             return
         colour = camera_colour(cam)
         self.log(f"{robot}/box", rr.Boxes2D(
@@ -567,9 +567,19 @@ class Recorder:
             [uv], radii=[7.0], colors=[CONTROL_COLOUR], labels=[label], show_labels=True,
             draw_order=_ORDER_MARKS))
 
-    def clear(self, stamp_ns: int, path: str) -> None:
+    def _clear_flat(self, path: str, children: Sequence[str]) -> None:
+        # Flat clears on the entity and each child this module logs under it: recursive
+        # clears are deprecated from rerun-sdk 0.46.
+        for entity in (path, *(f"{path}/{child}" for child in children)):
+            self.log(entity, self._rr.Clear(recursive=False))
+
+    def clear_target(self, cam: str, stamp_ns: int) -> None:
         self.at(stamp_ns)
-        self.log(path, self._rr.Clear(recursive=True))
+        self._clear_flat(cam_path(cam, "target"), ())
+
+    def clear_field(self, cam: str, stamp_ns: int) -> None:
+        self.at(stamp_ns)
+        self._clear_flat(cam_path(cam, "field"), ("arrows",))
 
     def handovers(self, cam: str, stamp_ns: int, points: Sequence[tuple[float, float]],
                   labels: Sequence[str], colours: Sequence[RGBA]) -> None:

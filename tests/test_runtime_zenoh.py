@@ -35,10 +35,12 @@ def running(make_bus):
 def test_latest_only_frames_under_a_slow_consumer(running):
     op, runner, pub = running
     op.gate.clear()
-    pub.publish(K.frame("3"), m.encode(frame(0)), latest_only=True)
+    # Published reliably so the transport drops none of them (a best-effort put may be dropped
+    # by a loaded router); what is under test is the runner's one-slot-per-key queue.
+    pub.publish(K.frame("3"), m.encode(frame(0)), latest_only=False)
     assert op.entered.wait(10)
     for seq in range(1, 50):
-        pub.publish(K.frame("3"), m.encode(frame(seq)), latest_only=True)
+        pub.publish(K.frame("3"), m.encode(frame(seq)), latest_only=False)
     # Wait until the runner has received all 49 frames it will get while blocked.
     assert runner.stats.wait_for(lambda st: st.get(K.frame("3")).received == 50, 10)
     op.gate.set()

@@ -257,9 +257,10 @@ def test_operator_logs_every_input_at_its_stamp(tmp_path):
     assert stamps(ent["/cams/A/image"]) == frame_stamps
     assert stamps(ent["/cams/A/image"], viz.TIMELINE_SEQ) == [0, 1, 2, 3]
     assert "EncodedImage:blob" in components(ent["/cams/A/image"])
-    assert stamps(ent["/cams/A/robot/box"]) == frame_stamps
-    assert stamps(ent["/cams/A/robot/heading"]) == frame_stamps
-    assert stamps(ent["/cams/A/robot"]) == [8 * S]  # cleared once, when no longer seen
+    # Cleared once, when no longer seen: a flat clear on the robot and each of its parts.
+    assert stamps(ent["/cams/A/robot"]) == [8 * S]
+    for part in ("box", "centre", "heading"):
+        assert stamps(ent[f"/cams/A/robot/{part}"]) == [*frame_stamps, 8 * S], part
     assert stamps(ent["/cams/A/track"]) == frame_stamps[1:]  # a strip needs two points
     assert "SegmentationImage:buffer" in components(ent["/cams/A/drivable"])
     assert stamps(ent["/cams/A/field"]) == [6 * S]  # once, despite the repeated plan
@@ -434,6 +435,7 @@ def test_a_goal_draws_its_field_and_a_new_plan_elsewhere_clears_it(tmp_path):
     # Drawn at 2 s; the target on an obstacle has no field (cleared, reported); then the
     # plan that does not pass through A clears A's target.
     assert stamps(ent["/cams/A/field"]) == [2 * S, 2 * S + 5, 3 * S]
+    assert stamps(ent["/cams/A/field/arrows"]) == [2 * S, 2 * S + 5, 3 * S]
     assert stamps(ent["/cams/A/target"]) == [2 * S, 2 * S + 5, 3 * S]
     assert stamps(ent["/cams/B/target"]) == [3 * S]
     texts = log_texts(ent)
