@@ -19,6 +19,7 @@ from relay.detector.model import (
     decode_heading,
     load_checkpoint,
     mask_crop,
+    mask_crop_plain,
     orientation_crop,
     refiner_crop,
     save_checkpoint,
@@ -177,6 +178,25 @@ def test_mask_crop_keeps_the_robot_and_greys_the_background() -> None:
     full[40:60, 60:80] = 200
     plain = orientation_crop(full, None, 70.0, 50.0, 32.0, SMALL)
     assert plain.shape == (SMALL.crop, SMALL.crop, 3) and plain.max() == 200
+
+
+@pytest.mark.parametrize("side", [1, 2, 7, 64, 65, 96])
+def test_mask_crop_equals_its_plain_numpy_definition(side: int) -> None:
+    """The fast mask (histogram medians, pairwise channel maxima) is bit-for-bit the plain
+    one: odd and even pixel counts, dark crops, a black background, exposure gains."""
+    rng = np.random.default_rng(side)
+    for k in range(40):
+        crop = rng.integers(0, 256, (side, side, 3), dtype=np.uint8)
+        if k % 3 == 0:
+            crop //= np.uint8(rng.integers(2, 9))
+        bg = np.clip(crop * rng.uniform(0.8, 1.2) + rng.integers(-15, 16, crop.shape), 0,
+                     255).astype(np.uint8)
+        if k % 5 == 0:
+            bg[:] = 0
+        if k % 7 == 0:
+            crop[: side // 2] = 200  # many equal brightness values around the median
+        np.testing.assert_array_equal(mask_crop(crop, bg, SMALL),
+                                      mask_crop_plain(crop, bg, SMALL), err_msg=f"{k}")
 
 
 def test_background_shape_is_checked_and_mirror_average_is_a_valid_heading() -> None:
