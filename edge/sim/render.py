@@ -381,6 +381,22 @@ def robot_extent(spec: RobotSpec) -> tuple[float, float]:
     return spec.radius + 0.12, spec.mast_height
 
 
+def _part_window(cam: CameraModel, cx: float, cy: float, r: float, z0: float, z1: float,
+                 origin: tuple[int, int], grid: tuple[int, int]) -> tuple[range, range]:
+    """Rows and columns of a ray grid (``grid`` = (rows, cols) starting at pixel ``origin``)
+    inside the projected bounding box of a vertical cylinder, with the same pixel margins
+    as the robot's rectangle; the whole grid when the box straddles the camera plane."""
+    corners = np.array([[cx + a * r, cy + b * r, z] for a in (-1, 1) for b in (-1, 1)
+                        for z in (z0, z1)])
+    uv, depth = cam.project(corners)
+    hh, ww = grid
+    if (depth <= 0.02).any():
+        return range(hh), range(ww)
+    u0, v0 = np.floor(uv.min(0)).astype(int) - 1 - np.asarray(origin)
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + 2 - np.asarray(origin)
+    return range(max(v0, 0), min(max(v1, 0), hh)), range(max(u0, 0), min(max(u1, 0), ww))
+
+
 def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
                  pose: tuple[float, float, float], light: np.ndarray, ambient: float,
                  brightness: float, max_pixels: int = 4_000_000) -> RobotLayer | None:
@@ -408,12 +424,22 @@ def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
     part = np.full(d.shape[0], -1, np.int8)
     is_top = np.zeros(d.shape[0], bool)
     parts = robot_parts(spec)
+    grid = (hh, ww)
     for k, (_, px, py, r, z0, z1) in enumerate(parts):
-        t, topcap = _ray_cylinder(o, d, x + c * px - s * py, y + s * px + c * py, r, z0, z1)
-        better = t < best
-        best = np.where(better, t, best)
-        part[better] = k
-        is_top[better] = topcap[better]
+        pcx, pcy = x + c * px - s * py, y + s * px + c * py
+        # Only the rays through the part's own projected bounding box can hit it: the
+        # smaller parts (pole, mast, cap) cover a fraction of the robot's rectangle.
+        rows, cols = _part_window(cam, pcx, pcy, r, z0, z1, (u0, v0), grid)
+        sel = (np.arange(rows.start, rows.stop)[:, None] * ww +
+               np.arange(cols.start, cols.stop)).ravel()
+        if not sel.size:
+            continue
+        t, topcap = _ray_cylinder(o, d[sel], pcx, pcy, r, z0, z1)
+        better = t < best[sel]
+        hit = sel[better]
+        best[hit] = t[better]
+        part[hit] = k
+        is_top[hit] = topcap[better]
     sil = np.isfinite(best)
 
     # Which silhouette pixels are inside the image and in front of the static scene.
