@@ -193,6 +193,9 @@ class ControllerOperatorSettings:
     rejoin_px: float = setting(_CTRL.rejoin_px, "a robot just off the planning mask or the "
                                                 "image drives back onto it from this close "
                                                 "(px, or half its width; 0 = off)")
+    orbit_guard: bool = setting(_CTRL.orbit_guard, "near the goal, slow down so that the "
+                                                   "robot cannot circle it (see "
+                                                   "relay.control)")
     slowdown_radius_px: float = setting(
         _CTRL.slowdown_radius_px, "speed scales down inside this distance to the goal when "
                                   "the robot's image width is unknown (px)")
@@ -301,7 +304,7 @@ class ControllerOperatorSettings:
             guard=self.guard, full_speed_rad=self.full_speed_rad,
             robot_diameter_m=self.robot_diameter_m,
             braking_decel=self.braking_decel, latency_s=self.latency_s,
-            rejoin_px=self.rejoin_px)
+            rejoin_px=self.rejoin_px, orbit_guard=self.orbit_guard)
 
     def field_settings(self) -> GeodesicSettings | None:
         """The geodesic field's settings (None for the potential field: its defaults)."""

@@ -122,6 +122,9 @@ class ControllerSettings:
     latency_s: float = setting(
         0.15, "time (s) from a robot position to the command it gets acting: a frame "
               "period plus the command latency")
+    orbit_guard: bool = setting(
+        True, "near the goal, cap v so that the base turning at max_angular_speed can "
+              "still pass through the goal with the heading error it has (needs the scale)")
     rejoin_px: float = setting(
         8.0, "when the robot's pixel has no field direction (just off the planning mask or "
              "the image: a box cut by the border, detection noise at a wall), steer towards "
@@ -326,6 +329,14 @@ class HeadingController:
         if goal_scale is not None and s.braking_decel > 0:
             goal = self._braking_speed(max(0.0, dist - s.goal_radius_px) / goal_scale) \
                 / s.linear_speed
+            if math.isfinite(dist) and s.orbit_guard:
+                # The circle the base turns on at full rate must pass through the goal,
+                # radius v / w_max <= d / (2 |sin e|); faster, it circles the goal (where the
+                # heading estimate is poor, far from the camera, for seconds).
+                sin_e = abs(math.sin(error))
+                if sin_e > 1e-6:
+                    goal = min(goal, s.max_angular_speed * dist / goal_scale
+                               / (2.0 * sin_e) / s.linear_speed)
         else:
             goal = dist / s.slowdown_radius_px
         near = 1.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -185,6 +186,30 @@ def test_braking_curve_from_the_robot_width() -> None:
     assert c.step((490.0, 240.0), 0.0, 0, f, robot_width_px=17.5).v > near.v
     c.reset()  # no width (or braking off): the linear slow-down inside 60 px
     assert c.step((490.0, 240.0), 0.0, 0, f).v == pytest.approx(0.3 * 10 / 60, rel=1e-3)
+
+
+def test_near_the_goal_the_turning_circle_must_pass_through_it() -> None:
+    """100 px per metre, a 0.5 rad heading error. 20 px (0.2 m) from the goal the cruise
+    speed turns on a circle (0.3 / 1.5 = 0.2 m) inside the one through the goal
+    (0.2 / (2 sin 0.5) = 0.209 m): no cap. 10 px away the braking curve would allow
+    0.209 m/s, but only 0.156 m/s turns tightly enough to pass through the goal."""
+    f = open_field()
+    s = ControllerSettings(linear_speed=0.3, max_angular_speed=1.5, braking_decel=0.5,
+                           latency_s=0.15, goal_radius_px=2.5, full_speed_rad=0.6)
+    for dist_px in (20.0, 10.0):
+        braking = 0.5 * (math.sqrt(0.15**2 + 2 * (dist_px - 2.5) / 100 / 0.5) - 0.15)
+        orbit = 1.5 * dist_px / 100 / (2 * math.sin(0.5))
+        guarded = HeadingController(s).step((500.0 - dist_px, 240.0), -0.5, 0, f,
+                                            robot_width_px=35.0)
+        free = HeadingController(dataclasses.replace(s, orbit_guard=False)).step(
+            (500.0 - dist_px, 240.0), -0.5, 0, f, robot_width_px=35.0)
+        assert free.v == pytest.approx(min(0.3, braking), rel=1e-3)
+        assert guarded.v == pytest.approx(min(0.3, braking, orbit), rel=1e-3)
+    assert guarded.v < 0.8 * free.v  # at 10 px the circle, not the braking, sets the speed
+    # Heading straight at the goal there is no circle to fit: the braking curve alone.
+    straight = HeadingController(s).step((490.0, 240.0), 0.0, 0, f, robot_width_px=35.0)
+    assert straight.v == pytest.approx(0.5 * (math.sqrt(0.15**2 + 2 * 0.075 / 0.5) - 0.15),
+                                       rel=1e-3)
 
 
 def test_braking_stops_an_accelerating_base_at_the_goal_sooner_than_the_linear_slowdown():
