@@ -169,3 +169,41 @@ def test_determinism(default_scenario):
     assert all(np.array_equal(a, b) for a, b in zip(f1, f2, strict=True))
     assert p1 != p3
     assert not any(np.array_equal(a, b) for a, b in zip(f1, f3, strict=True))
+
+
+def test_each_robot_part_is_ray_cast_only_where_it_can_be_hit(default_world):
+    """render_robot casts each part's rays inside the part's projected box only: over the
+    whole robot rectangle, no ray outside that window hits the part (poses all over each
+    view of three cameras, close to them and far)."""
+    from edge.sim.render import _part_window, _ray_cylinder, robot_extent, robot_parts
+
+    w = default_world
+    spec = w.scenario.robot
+    rng = np.random.default_rng(3)
+    rad, top = robot_extent(spec)
+    checked = 0
+    for cam_id in ("3", "5", "8"):  # near and far, from above and from the side
+        cam = w.camera(cam_id)
+        pts = w.viewable_positions(cam_id)
+        for x, y in pts[rng.choice(len(pts), 8, replace=False)]:
+            th = rng.uniform(-math.pi, math.pi)
+            corners = np.array([[x + a * rad, y + b * rad, z] for a in (-1, 1)
+                                for b in (-1, 1) for z in (0.0, top)])
+            uv, _depth = cam.project(corners)
+            u0, v0 = np.floor(uv.min(0)).astype(int) - 1
+            u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
+            d = cam.ray_grid(u0, v0, u1, v1)
+            hh, ww = d.shape[:2]
+            rays = d.reshape(-1, 3)
+            c, s = math.cos(th), math.sin(th)
+            for _name, px, py, r, z0, z1 in robot_parts(spec):
+                pcx, pcy = x + c * px - s * py, y + s * px + c * py
+                t, _top = _ray_cylinder(cam.center.astype(np.float32), rays, pcx, pcy, r,
+                                        z0, z1)
+                hit = np.isfinite(t).reshape(hh, ww)
+                rows, cols = _part_window(cam, pcx, pcy, r, z0, z1, (u0, v0), (hh, ww))
+                outside = hit.copy()
+                outside[rows.start:rows.stop, cols.start:cols.stop] = False
+                assert not outside.any(), (cam_id, _name, (x, y, th))
+                checked += int(hit.any())
+    assert checked > 80  # the parts were really seen
