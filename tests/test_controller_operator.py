@@ -607,18 +607,23 @@ def drive_toy_robot(h, stuck_heading: float, radius_px: float = 25.0,
     return "running", "", (u, v)
 
 
+@pytest.mark.parametrize("cutoff_px", [25.0, 40.0])
 @pytest.mark.parametrize("stuck_heading", [2.5, -2.0, 0.5])
 def test_a_forward_probe_frees_a_robot_whose_heading_estimate_is_stuck(mask_dir,
-                                                                       stuck_heading):
+                                                                       stuck_heading,
+                                                                       cutoff_px):
     # Without the probe (and without noticing the estimate is stuck) it turns on the spot
     # chasing an estimate that never moves.
     state, detail, (u, v) = drive_toy_robot(
-        make(mask_dir, probe_after_s=0.0, stuck_turn_deg=0.0), stuck_heading)
+        make(mask_dir, probe_after_s=0.0, stuck_turn_deg=0.0, clearance_cutoff_px=cutoff_px),
+        stuck_heading)
     assert state == "failed" and detail.startswith("stuck") and math.dist((u, v), (40, 20)) < 25
     # With it, the robot drives ahead a little, the motion shows where it faces, and it
-    # gets out of the bad place and on to the goal.
-    h = make(mask_dir, stuck_turn_deg=0.0)
-    state, detail, (u, v) = drive_toy_robot(h, stuck_heading)
+    # gets out of the bad place and on to the goal. How long that takes depends on which
+    # way the probe happens to face (the turns before it, which the field's shape sets):
+    # 7.5-21 s here, so the stall check must not cut it short.
+    h = make(mask_dir, stuck_turn_deg=0.0, stall_s=30.0, clearance_cutoff_px=cutoff_px)
+    state, detail, (u, v) = drive_toy_robot(h, stuck_heading, seconds=30.0)
     assert state == "succeeded", detail
     assert math.dist((u, v), (40, 100)) < 5 and h.operator.heading_overrides > 0
 
@@ -660,7 +665,7 @@ def test_clearance_weight_reaches_the_field_and_is_checked(mask_dir):
 def test_clearance_cutoff_reaches_the_field_and_is_checked(mask_dir):
     """--clearance-cutoff-px bounds where the extra cost near obstacles applies: with a
     small cutoff a pixel 4 px from the wall still costs extra, one 20 px away no longer
-    does (its value is the straight distance) while the default cutoff (40 px) charges it;
+    does (its value is the straight distance) while a cutoff of 40 px charges it;
     a cutoff of 1 px or less is refused."""
     values = {}
     for cut in (10.0, 40.0):
