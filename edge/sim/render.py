@@ -381,19 +381,32 @@ def robot_extent(spec: RobotSpec) -> tuple[float, float]:
     return spec.radius + 0.12, spec.mast_height
 
 
-def _part_window(cam: CameraModel, cx: float, cy: float, r: float, z0: float, z1: float,
-                 origin: tuple[int, int], grid: tuple[int, int]) -> tuple[range, range]:
-    """Rows and columns of a ray grid (``grid`` = (rows, cols) starting at pixel ``origin``)
-    inside the projected bounding box of a vertical cylinder, with the same pixel margins
-    as the robot's rectangle; the whole grid when the box straddles the camera plane."""
+def _projected_box(cam: CameraModel, cx: float, cy: float, r: float, z0: float, z1: float
+                   ) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle [u0, u1) x [v0, v1) holding the projection of the box around a
+    vertical cylinder (a pixel of margin on each side); None when the box straddles the
+    camera plane."""
     corners = np.array([[cx + a * r, cy + b * r, z] for a in (-1, 1) for b in (-1, 1)
                         for z in (z0, z1)])
     uv, depth = cam.project(corners)
-    hh, ww = grid
     if (depth <= 0.02).any():
+        return None
+    u0, v0 = np.floor(uv.min(0)).astype(int) - 1
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
+    return int(u0), int(v0), int(u1), int(v1)
+
+
+def _part_window(cam: CameraModel, cx: float, cy: float, r: float, z0: float, z1: float,
+                 origin: tuple[int, int], grid: tuple[int, int]) -> tuple[range, range]:
+    """Rows and columns of a ray grid (``grid`` = (rows, cols) starting at pixel ``origin``)
+    inside a part's :func:`_projected_box`; the whole grid when that straddles the camera
+    plane."""
+    hh, ww = grid
+    box = _projected_box(cam, cx, cy, r, z0, z1)
+    if box is None:
         return range(hh), range(ww)
-    u0, v0 = np.floor(uv.min(0)).astype(int) - 1 - np.asarray(origin)
-    u1, v1 = np.ceil(uv.max(0)).astype(int) + 2 - np.asarray(origin)
+    u0, v0, u1, v1 = box[0] - origin[0], box[1] - origin[1], box[2] - origin[0], \
+        box[3] - origin[1]
     return range(max(v0, 0), min(max(v1, 0), hh)), range(max(u0, 0), min(max(u1, 0), ww))
 
 
@@ -403,14 +416,8 @@ def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
     """Ray cast the robot inside its projected bounding rectangle; None if not in view."""
     x, y, th = pose
     rad, top = robot_extent(spec)
-    corners = np.array([[x + a * rad, y + b * rad, z] for a in (-1, 1) for b in (-1, 1)
-                        for z in (0.0, top)])
-    uv, depth = cam.project(corners)
-    if (depth <= 0.02).any():  # straddles the camera plane: use the whole image
-        u0, v0, u1, v1 = 0, 0, cam.width, cam.height
-    else:
-        u0, v0 = np.floor(uv.min(0)).astype(int) - 1
-        u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
+    # Straddling the camera plane: the whole image.
+    u0, v0, u1, v1 = _projected_box(cam, x, y, rad, 0.0, top) or (0, 0, cam.width, cam.height)
     if u1 <= 0 or v1 <= 0 or u0 >= cam.width or v0 >= cam.height:
         return None
     if (u1 - u0) * (v1 - v0) > max_pixels:  # absurdly close: clip to the image

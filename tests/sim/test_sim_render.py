@@ -175,7 +175,13 @@ def test_each_robot_part_is_ray_cast_only_where_it_can_be_hit(default_world):
     """render_robot casts each part's rays inside the part's projected box only: over the
     whole robot rectangle, no ray outside that window hits the part (poses all over each
     view of three cameras, close to them and far)."""
-    from edge.sim.render import _part_window, _ray_cylinder, robot_extent, robot_parts
+    from edge.sim.render import (
+        _part_window,
+        _projected_box,
+        _ray_cylinder,
+        robot_extent,
+        robot_parts,
+    )
 
     w = default_world
     spec = w.scenario.robot
@@ -187,11 +193,7 @@ def test_each_robot_part_is_ray_cast_only_where_it_can_be_hit(default_world):
         pts = w.viewable_positions(cam_id)
         for x, y in pts[rng.choice(len(pts), 8, replace=False)]:
             th = rng.uniform(-math.pi, math.pi)
-            corners = np.array([[x + a * rad, y + b * rad, z] for a in (-1, 1)
-                                for b in (-1, 1) for z in (0.0, top)])
-            uv, _depth = cam.project(corners)
-            u0, v0 = np.floor(uv.min(0)).astype(int) - 1
-            u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
+            u0, v0, u1, v1 = _projected_box(cam, x, y, rad, 0.0, top)
             d = cam.ray_grid(u0, v0, u1, v1)
             hh, ww = d.shape[:2]
             rays = d.reshape(-1, 3)
