@@ -104,7 +104,7 @@ class GeodesicSettings:
     clearance_weight_px: float = setting(
         6.0, "k in cost = 1 + k*max(0, 1/clearance - 1/cutoff); px; 0 = shortest paths")
     clearance_cutoff_px: float = setting(
-        25.0, "clearance (px) beyond which travel costs no extra")
+        40.0, "clearance (px) beyond which travel costs no extra")
     lookahead_px: float = setting(
         4.0, "a direction whose point this far ahead (px) is an obstacle is turned aside")
 
