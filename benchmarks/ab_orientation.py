@@ -6,12 +6,14 @@ Usage (after ``eval_detector.py --cameras 5 8 --out DIR`` has installed the came
         --b orient_squash=0.35 orient_blur=2.0
 
 Per camera: the orientation estimator of DIR/cam_<C>.pt is trained again from scratch on
-that install's walk (DIR/cam_<C>/), once with the default TrainSettings (A) and once with
-the overrides (B), same seed and CPU budget, position networks untouched; both are scored
-by eval_detector's evaluation on the same held-out trajectories (per-frame heading h_,
-tracked t_; val: the training's best held-out score, median + 0.2 p95 deg on walk runs;
-steps: training steps done). Training is not bit-reproducible (its budget is CPU time),
-so a difference of a degree or two is noise; rerun with another --seed to see its size.
+that install's walk, then on walk and spins (DIR/cam_<C>/; the install's two stages),
+once with the default TrainSettings (A) and once with the overrides (B), same seed and
+CPU budget, position networks untouched; both are scored by eval_detector's evaluation
+on the same held-out trajectories (per-frame heading h_, tracked t_; val: the training's
+best held-out score, median + 0.2 p95 deg on walk runs; steps: training steps done).
+Training is not bit-reproducible (its budget is CPU time, and torch's float sums depend
+on the thread count), so a difference of a degree or two is noise; rerun with another
+--seed to see its size: the seed alone moves a camera's heading p95 by about +-3 deg.
 """
 
 from __future__ import annotations
@@ -32,7 +34,12 @@ from eval_detector import evaluate
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
 from relay.detector.model import Detector, load_checkpoint
-from relay.detector.train import TrainSettings, orient_data, train_orientation
+from relay.detector.train import (
+    TrainSettings,
+    orient_data,
+    train_orientation,
+    train_with_spin_headings,
+)
 
 
 def overrides(items: list[str]) -> dict[str, float]:
@@ -74,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
             model.orientation = type(model.orientation)(model.cfg, 2 * model.cfg.n_bins)
             torch.set_num_threads(1)
             m = train_orientation(model, data, settings, cb=lambda *_: None)
+            # ... and its second stage on the spins too, as the install trains it.
+            m.update(train_with_spin_headings(model, a.out / f"cam_{cam}", data, settings,
+                                              cb=lambda *_: None))
             det = Detector(model.eval(), cam)
             for seed in a.eval_seeds:
                 r = evaluate(det, World(sc, seed=sc.seed + 1000), cam, a.n_eval, 0, seed)

@@ -178,7 +178,8 @@ def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,
     """The whole install of several simulated cameras, ``jobs`` at a time in worker
     processes (training uses ``train.threads`` threads each, by default the cores divided
     by ``jobs``, so ``jobs`` up to the number of cores divides the wall time). Every camera
-    gets a world of its own, so its result does not depend on ``jobs`` or on the order.
+    gets a world of its own, so its data do not depend on ``jobs`` or on the order (its
+    networks do, through the thread count: torch's float sums differ with it).
     Returns, per camera, its result or the error that stopped it; one camera's failure does
     not stop the others."""
     say = say or (lambda text: print(text, flush=True))

@@ -982,7 +982,8 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
                       restart: bool = True) -> dict[str, float]:
     """Train model.orientation on walk crops with heading-from-motion labels.
 
-    The estimator starts from weights drawn from the seed, so an install is repeatable. A
+    The estimator starts from weights drawn from the seed, so an install is repeatable (on
+    the same number of threads: torch's float sums differ with it). A
     few starts never leave the "every heading equally likely" plateau within the budget
     (held-out median error near 90 deg); such a run is started again from other weights, up
     to ``attempts`` runs in all, and the best run is kept. ``restart=False``: one run that
