@@ -463,13 +463,21 @@ class Installer:
 
     # simulator --------------------------------------------------------------------------
     def world(self) -> Any:
+        """The scenario's world, for its cameras and geometry (one per installer)."""
         if self._world is None:
-            from edge.sim.scenario import load_scenario
-            from edge.sim.world import World
-            from edge.sim_node import resolve_scenario
-
-            self._world = World(load_scenario(resolve_scenario(self.scenario)))
+            self._world = self.step_world()
         return self._world
+
+    def step_world(self) -> Any:
+        """A fresh world for one collection step: its clock, sensor noise and actuation
+        noise start afresh, so what a step collects does not depend on which steps ran
+        before it in this process (a walk resumed after its spins is the walk an
+        uninterrupted install makes)."""
+        from edge.sim.scenario import load_scenario
+        from edge.sim.world import World
+        from edge.sim_node import resolve_scenario
+
+        return World(load_scenario(resolve_scenario(self.scenario)))
 
     def cameras(self) -> list[str]:
         return list(self.world().camera_ids)
@@ -495,7 +503,7 @@ class Installer:
         self._refuse_other_settings(data, "spins", settings)
         data.begin("spins", settings)
         t0 = time.perf_counter()
-        world = self.world()
+        world = self.step_world()
         summary = collect_spins(world, cam, data.root, self.collect, progress=self.bar)
         summary.update(collect_negatives(world, cam, data.root, self.collect,
                                          progress=self.bar))
@@ -522,8 +530,9 @@ class Installer:
         self._threads()  # the walk's detector too: parallel installs must not oversubscribe
         t0 = time.perf_counter()
         ck = load_checkpoint(data.position_path)
-        summary = collect_walk(self.world(), cam, data.root, Detector(ck.model, cam),
-                               self.collect, progress=self.bar)
+        world = self.step_world()
+        summary = collect_walk(world, cam, data.root, Detector(ck.model, cam), self.collect,
+                               progress=self.bar)
         self.bar.end()
         data.finish("walk", settings, inputs, walk_outputs(data, self.collect.walk_frames),
                     _jsonable(summary), time.perf_counter() - t0)

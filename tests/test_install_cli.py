@@ -15,7 +15,7 @@ from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
 from relay import cli, install
 from relay import messages as m
-from relay.detector.collect import chunks
+from relay.detector.collect import chunks, load_kind
 from relay.detector.model import DetectorOutput, load_checkpoint
 from relay.install import ProgressBar
 from relay.keys import Keys
@@ -42,14 +42,21 @@ class TruthDetector:
         return DetectorOutput(True, t.bbox, t.center, None, 1.0)
 
 
-def walk_on_truth(monkeypatch, scenario="default"):
-    """The installer's world, and walks driven by its truth instead of the tiny detector."""
+def walk_on_truth(monkeypatch, scenario="default") -> list[World]:
+    """Walks driven by the truth of the world each step gets, instead of the tiny
+    detector; returns the worlds the installers made, newest last."""
     import relay.detector.model as model
 
-    world = World(load_scenario(SCENARIO_DIR / f"{scenario}.json5"))
-    monkeypatch.setattr(install.Installer, "world", lambda self: world)
-    monkeypatch.setattr(model, "Detector", lambda _model, cam: TruthDetector(world, cam))
-    return world
+    worlds: list[World] = []
+
+    def step_world(_self) -> World:
+        worlds.append(World(load_scenario(SCENARIO_DIR / f"{scenario}.json5")))
+        return worlds[-1]
+
+    monkeypatch.setattr(install.Installer, "step_world", step_world)
+    # The walk makes its detector right after its world: the newest is the walk's.
+    monkeypatch.setattr(model, "Detector", lambda _model, cam: TruthDetector(worlds[-1], cam))
+    return worlds
 
 
 def relay_install(capsys, *args: str) -> tuple[int, str, str]:
@@ -148,16 +155,35 @@ def test_interrupted_install_keeps_its_data_and_the_rerun_reuses_completed_steps
     assert code == 0 and "walk: 300 frames (150 new;" in out
 
 
+def test_a_walk_resumed_after_the_spins_is_the_walk_of_an_uninterrupted_install(
+        capsys, tmp_path, monkeypatch):
+    """Each collection step gets a world of its own: the walk of an install stopped after
+    its spins and run again is, frame for frame, that of an install run at once (and not
+    another draw of the sensor noise, whose clock the spins had moved on)."""
+    walk_on_truth(monkeypatch)
+    at_once, resumed = tmp_path / "at_once", tmp_path / "resumed"
+    assert relay_install(capsys, "camera", "7", "--dir", str(at_once), *TINY)[0] == 0
+    assert relay_install(capsys, "spins", "--camera", "7", "--dir", str(resumed), *TINY)[0] == 0
+    code, out, _ = relay_install(capsys, "camera", "7", "--dir", str(resumed), *TINY)
+    assert code == 0 and "camera 7: spins: complete, reused" in out
+    walks = [load_kind(d / "data" / "7", "walk") for d in (at_once, resumed)]
+    assert len(walks[0]) == len(walks[1]) == 2
+    for a, b in zip(*walks, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
 def test_install_all_installs_every_camera_of_the_scenario(capsys, tmp_path, monkeypatch):
-    world = walk_on_truth(monkeypatch, "two_rooms")
+    worlds = walk_on_truth(monkeypatch, "two_rooms")
     smaller = ["--collect", "n_spins=2", "--collect", "spin_turns=0.3", "--collect",
-               "n_negatives=10", "--collect", "walk_frames=300", "--collect", "chunk_frames=300",
+               "n_negatives=10", "--collect", "walk_frames=400", "--collect", "chunk_frames=400",
                "--train", "max_steps=10", "--train", "batch=8", "--train", "eval_every=10"]
     # --jobs 1: the truth-driven walk double lives in this process, not in workers.
     code, out, err = relay_install(capsys, "all", "--scenario", "two_rooms", "--dir",
                                    str(tmp_path), "--jobs", "1", *smaller)
     assert code == 0, err
-    for cam in world.camera_ids:
+    for cam in worlds[0].camera_ids:
         assert load_checkpoint(tmp_path / "models" / f"{cam}.pt").camera_id == cam
         assert f"camera {cam}: installed" in out
 
