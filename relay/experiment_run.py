@@ -463,8 +463,14 @@ class BusRunner:
         return out
 
     def place_at(self, destination: Destination) -> None:
+        """Set the robot down at ``destination`` facing as the human baseline's driver
+        arrives there from the cycle's previous destination: the first traversal then
+        starts as the human row's does, as every later one does."""
         assert destination.world is not None
-        place(self.bus, self.keys, self.watch, self.robot, *destination.world, 0.0)
+        before = self.destinations[destination.index - 1] if self.destinations else None
+        yaw = (self.human.arrival_heading(before.world, destination.world)
+               if before is not None and before.world is not None else 0.0)
+        place(self.bus, self.keys, self.watch, self.robot, *destination.world, yaw)
 
     def traverse(self, leg: Leg) -> TraversalRecord:
         from relay.messages import Goal, encode

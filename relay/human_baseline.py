@@ -336,18 +336,18 @@ class HumanBaseline:
             if d.world is None:
                 raise BaselineError(f"destination {d.index} needs its floor point "
                                     "(Destination.world) for the human baseline")
-        paths = [self.plan.shortest_path(destinations[i].world,
-                                         destinations[(i + 1) % n].world)[1]
-                 for i in range(n)]
-
-        def arrival(path) -> float:
-            (x0, y0), (x1, y1) = path[-2], path[-1]
-            return math.atan2(y1 - y0, x1 - x0)
-
         out = []
         for i in range(n):
             src, dst = destinations[i].world, destinations[(i + 1) % n].world
-            heading = arrival(paths[i - 1])  # the path into destination i
+            heading = self.arrival_heading(destinations[i - 1].world, src)
             out.append(human_drive(self.plan, (src[0], src[1], heading), dst,
                                    self.robot).time_s)
         return out
+
+    def arrival_heading(self, start: Point, goal: Point) -> float:
+        """The heading (rad) the driver arrives at ``goal`` with from ``start``: that of the
+        shortest path's last leg. The experiment sets the robot down at its first
+        destination facing so, as the human row's first traversal starts."""
+        path = self.plan.shortest_path(start, goal)[1]
+        (x0, y0), (x1, y1) = path[-2], path[-1]
+        return math.atan2(y1 - y0, x1 - x0)

@@ -209,8 +209,12 @@ def test_protocol_over_the_fake_bus_writes_the_table(two_rooms, tmp_path):
     assert body["summary"]["successes"] == 4
     # Traversal i drives to destination i + 1: into cams[1], cams[2], then back to cams[0].
     assert body["table_s"][0] == [None, pytest.approx(4.0), pytest.approx(3.0)]
-    # The first destination's floor point is where the robot was set down.
-    assert sim.pose[:2] == pytest.approx(result.destinations[0].world)
+    # The first destination's floor point is where the robot was set down, facing as the
+    # human baseline's driver arrives there from the last destination of the cycle.
+    first, last = result.destinations[0].world, result.destinations[-1].world
+    assert sim.pose[:2] == pytest.approx(first)
+    heading = HumanBaseline(two_rooms.scenario).arrival_heading(last, first)
+    assert sim.pose[2] == pytest.approx(heading) and abs(heading) > 0.1
     assert "x" in result.table_text()
 
 
