@@ -13,7 +13,7 @@ on the same held-out trajectories (per-frame heading h_, tracked t_; val: the tr
 best held-out score, median + 0.2 p95 deg on walk runs; steps: training steps done).
 Training is not bit-reproducible (its budget is CPU time, and torch's float sums depend
 on the thread count), so a difference of a degree or two is noise; rerun with another
---seed to see its size: the seed alone moves a camera's heading p95 by about +-3 deg.
+--seed to see its size: the seed alone moves a camera's heading p95 by several degrees.
 """
 
 from __future__ import annotations
