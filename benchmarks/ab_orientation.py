@@ -34,12 +34,7 @@ from eval_detector import evaluate
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
 from relay.detector.model import Detector, load_checkpoint
-from relay.detector.train import (
-    TrainSettings,
-    orient_data,
-    train_orientation,
-    train_with_spin_headings,
-)
+from relay.detector.train import TrainSettings, orient_data, train_orientation_stages
 
 
 def overrides(items: list[str]) -> dict[str, float]:
@@ -80,10 +75,8 @@ def main(argv: list[str] | None = None) -> int:
             torch.manual_seed(a.seed)  # a fresh estimator, the same for both variants
             model.orientation = type(model.orientation)(model.cfg, 2 * model.cfg.n_bins)
             torch.set_num_threads(1)
-            m = train_orientation(model, data, settings, cb=lambda *_: None)
-            # ... and its second stage on the spins too, as the install trains it.
-            m.update(train_with_spin_headings(model, a.out / f"cam_{cam}", data, settings,
-                                              cb=lambda *_: None))
+            m = train_orientation_stages(model, a.out / f"cam_{cam}", data, settings,
+                                         cb=lambda *_: None)
             det = Detector(model.eval(), cam)
             for seed in a.eval_seeds:
                 r = evaluate(det, World(sc, seed=sc.seed + 1000), cam, a.n_eval, 0, seed)

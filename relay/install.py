@@ -682,8 +682,7 @@ class Installer:
             CALIBRATION_VERSION,
             calibrate_min_score,
             orient_data,
-            train_orientation,
-            train_with_spin_headings,
+            train_orientation_stages,
         )
 
         settings = dataclasses.asdict(self.train)
@@ -701,12 +700,13 @@ class Installer:
                                 ck.model.known_background())
             steps = self.train.steps_of("orientation")
             self.bar("orientation", 0, steps)
-            metrics = {**ck.metrics, **train_orientation(ck.model, odata, self.train,
-                                                         self.bar)}
-            self.bar.end()
-            self.bar("orientation + spins", 0, max(steps // 2, 1))
-            metrics.update(train_with_spin_headings(ck.model, data.root, odata, self.train,
-                                                    self.bar))
+
+            def spin_stage_bar() -> None:
+                self.bar.end()
+                self.bar("orientation + spins", 0, max(steps // 2, 1))
+
+            metrics = {**ck.metrics, **train_orientation_stages(
+                ck.model, data.root, odata, self.train, self.bar, between=spin_stage_bar)}
         except RuntimeError as exc:  # too few heading labels for a training + held-out set
             reason = str(exc).removeprefix("orientation: ")
             raise InstallError(f"camera {data.cam}: orientation: {reason}: the position detector "

@@ -405,8 +405,8 @@ def _part_window(cam: CameraModel, cx: float, cy: float, r: float, z0: float, z1
     box = _projected_box(cam, cx, cy, r, z0, z1)
     if box is None:
         return range(hh), range(ww)
-    u0, v0, u1, v1 = box[0] - origin[0], box[1] - origin[1], box[2] - origin[0], \
-        box[3] - origin[1]
+    ou, ov = origin
+    u0, v0, u1, v1 = box[0] - ou, box[1] - ov, box[2] - ou, box[3] - ov
     return range(max(v0, 0), min(max(v1, 0), hh)), range(max(u0, 0), min(max(u1, 0), ww))
 
 

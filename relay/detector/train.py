@@ -1055,6 +1055,19 @@ def train_with_spin_headings(model: DetectorModel, root: Path, walk: OrientData,
     return info
 
 
+def train_orientation_stages(model: DetectorModel, root: Path, walk: OrientData,
+                             s: TrainSettings, cb: Callback | None = None,
+                             between: Callable[[], None] | None = None) -> dict[str, float]:
+    """Both stages of orientation training, as an install runs them: on the walk's labels
+    (:func:`train_orientation`), then on walk and spins (:func:`train_with_spin_headings`).
+    ``between`` runs between the two (the installer's progress bar)."""
+    metrics = train_orientation(model, walk, s, cb)
+    if between is not None:
+        between()
+    metrics.update(train_with_spin_headings(model, root, walk, s, cb))
+    return metrics
+
+
 # -- whole install ---------------------------------------------------------------------------------
 
 # -- the score threshold ---------------------------------------------------------------------------
@@ -1134,8 +1147,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     log(f"camera {cam}: walk of {collect.walk_frames} frames in {summary['walk_s']} s")
     odata = orient_data(root, train.val_fraction, background)
     summary["heading_labels"] = len(odata.heading)
-    metrics.update(train_orientation(model, odata, train, cb))
-    metrics.update(train_with_spin_headings(model, root, odata, train, cb))
+    metrics.update(train_orientation_stages(model, root, odata, train, cb))
     cfg, calibration = calibrate_min_score(model, root, seed=train.seed)
     metrics.update(calibration)
     summary["install_s"] = round(time.perf_counter() - t0, 1)
@@ -1144,5 +1156,5 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
 
 
 __all__ = ["REFINE_OUT", "TrainSettings", "calibrate_min_score", "install_camera",
-           "orient_data", "position_data", "train_orientation", "train_position",
-           "train_refiner"]
+           "orient_data", "position_data", "train_orientation", "train_orientation_stages",
+           "train_position", "train_refiner"]

@@ -198,7 +198,7 @@ def test_each_robot_part_is_ray_cast_only_where_it_can_be_hit(default_world):
             hh, ww = d.shape[:2]
             rays = d.reshape(-1, 3)
             c, s = math.cos(th), math.sin(th)
-            for _name, px, py, r, z0, z1 in robot_parts(spec):
+            for name, px, py, r, z0, z1 in robot_parts(spec):
                 pcx, pcy = x + c * px - s * py, y + s * px + c * py
                 t, _top = _ray_cylinder(cam.center.astype(np.float32), rays, pcx, pcy, r,
                                         z0, z1)
@@ -206,6 +206,6 @@ def test_each_robot_part_is_ray_cast_only_where_it_can_be_hit(default_world):
                 rows, cols = _part_window(cam, pcx, pcy, r, z0, z1, (u0, v0), (hh, ww))
                 outside = hit.copy()
                 outside[rows.start:rows.stop, cols.start:cols.stop] = False
-                assert not outside.any(), (cam_id, _name, (x, y, th))
+                assert not outside.any(), (cam_id, name, (x, y, th))
                 checked += int(hit.any())
     assert checked > 80  # the parts were really seen
