@@ -33,7 +33,11 @@ Targets:
 
 The field towards the target is built once per target pixel and kept (``--field-cache``
 per camera) for the same pixel met again (``--field geodesic`` by default,
-``--field potential`` for the paper's). On every seen detection of the camera in control it
+``--field potential`` for the paper's). With ``--prepare-handovers`` (the default) it also
+follows the camera graph (asked for on ``graph`` until the service answers, then
+``graph/update``) and, while no target is driven, builds the fields towards the graph's
+handover points in its cameras ahead, one per timer tick: a traversal that starts with a
+handover moves without building one. On every seen detection of the camera in control it
 runs :class:`relay.control.HeadingController` and publishes a
 :class:`~relay.messages.CmdVel` stamped with the detection's stamp (seq increasing). A
 detection without a heading uses the direction of motion since the previous seen detection
@@ -88,9 +92,19 @@ from relay.field import (
     make_field,
     pixel_values,
 )
+from relay.graph_client import GraphClient
 from relay.handover import map_points
 from relay.keys import check_name
-from relay.messages import CameraInfo, CmdVel, Detection, Goal, Plan, Status
+from relay.messages import (
+    CameraGraph,
+    CameraInfo,
+    CmdVel,
+    Detection,
+    Goal,
+    GraphUpdate,
+    Plan,
+    Status,
+)
 
 log = logging.getLogger("relay.controller")
 _CTRL = ControllerSettings()
@@ -213,6 +227,13 @@ class ControllerOperatorSettings:
         True, "drive Plans by itself (no planner running); off when a planner relays the "
               "robot with one Goal per step, so Plans are only announcements")
     field_cache: int = setting(8, "fields kept per camera for targets met again (count)")
+    prepare_handovers: bool = setting(
+        True, "follow the camera graph and build the fields towards its handover points in "
+              "these cameras ahead, while no target is driven, so a traversal that starts "
+              "with a handover moves without building one")
+    graph_retry_s: float = setting(2.0, "ask the graph service again this often until it "
+                                        "answers (s; with prepare_handovers)")
+    graph_query_timeout_s: float = setting(1.0, "wait this long for a graph reply (s)")
     aim_clearance_px: float = setting(
         15.0, "a waypoint Goal with an aim is driven on past towards the aim up to the last "
               "point this clear of obstacles and the image border, and a crossing's exits "
@@ -260,7 +281,7 @@ class ControllerOperatorSettings:
             raise ValueError(f"aim_clearance_px must be finite and >= 0 px, got "
                              f"{self.aim_clearance_px}")
         for name in ("lost_timeout_s", "wall_timeout_s", "check_period_s", "query_timeout_s",
-                     "near_goal_s"):
+                     "near_goal_s", "graph_retry_s", "graph_query_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0 s, got {value}")
@@ -369,6 +390,11 @@ class CameraState:
     eroded: np.ndarray | None = None
     #: the eroded mask's clearance map (px), for choosing exits (None: not made yet)
     clearance: np.ndarray | None = None
+    #: fields towards the camera graph's handover points here (prepare_handovers), built
+    #: ahead while idle and kept outside the ``fields`` cache so targets never evict them;
+    #: emptied when the mask or the graph changes. None: that point's field cannot be built
+    #: (its goal is not drivable): a goal there fails as it would without preparing.
+    handover_fields: dict[tuple, Field | None] = field(default_factory=dict)
     #: the camera's foreshortening measured on cruises (1/px, relay.control.scale_along),
     #: kept across targets: a property of the view, learnt while driving
     foreshortening: collections.deque = field(
@@ -394,6 +420,9 @@ class Controller:
         #: the newest detection of each camera served, to act on at once when a goal for
         #: that camera arrives (a handover): it may have come just before the goal
         self.latest: dict[str, Detection] = {}
+        self.graphs = GraphClient(settings.graph_query_timeout_s)
+        #: camera -> field keys of the graph's handover points in it (prepare_handovers)
+        self.handover_points: dict[str, dict[tuple, tuple[float, float]]] = {}
 
     # --- setup ------------------------------------------------------------------------------
     def setup(self, ctx: runtime.Context) -> None:
@@ -412,6 +441,15 @@ class Controller:
         ctx.subscribe(ctx.keys.goal(s.robot), Goal, self.on_goal)
         ctx.subscribe(ctx.keys.plan(s.robot), Plan, self.on_plan)
         ctx.every(s.check_period_s, self.check_lost)
+        if s.prepare_handovers and s.cam:
+            ctx.subscribe(ctx.keys.graph_update(), GraphUpdate, self.on_graph_update)
+            ctx.every(s.graph_retry_s, self.fetch_graph)
+            ctx.every(PREPARE_PERIOD_S, self.prepare_handover_field)
+
+    def on_start(self):
+        """Ask for the graph at once (prepare_handovers): its fields are then built before
+        the first goal."""
+        return self.fetch_graph() if self.settings.prepare_handovers and self.cams else None
 
     def _load(self, state: CameraState) -> bool:
         s = self.settings
@@ -432,10 +470,12 @@ class Controller:
         except DrivableError as exc:
             state.mask, state.error, state.eroded, state.clearance = None, str(exc), None, None
             state.fields.clear()
+            state.handover_fields.clear()
             self.ctx.log.warning("camera %s is not controllable: %s", state.cam, exc)
             return False
         state.error, state.eroded, state.clearance = "", None, None
         state.fields.clear()
+        state.handover_fields.clear()  # built again by prepare_handover_field
         self.ctx.log.info("camera %s: drivable mask %dx%d loaded from %s", state.cam,
                           state.mask.shape[1], state.mask.shape[0], source)
         return True
@@ -511,11 +551,64 @@ class Controller:
 
     def _field(self, state: CameraState, u: float, v: float) -> Field:
         """The field towards (u, v), built once per target: a Plan and the planner's step
-        Goal for the same pixel, or a target met again, reuse it (~10-30 ms each)."""
+        Goal for the same pixel, or a target met again, reuse it (~10-30 ms each), and a
+        handover point's is usually built ahead (:meth:`prepare_handover_field`)."""
         assert state.mask is not None
-        return self._cached(state, (round(u, 2), round(v, 2)), lambda: make_field(
-            self.settings.field, self._planning_mask(state, u, v), (u, v),
-            self._field_settings))
+        key = _field_key(u, v)
+        prepared = state.handover_fields.get(key)
+        if prepared is not None:
+            return prepared
+        return self._cached(state, key, lambda: self._build_field(state, u, v))
+
+    def _build_field(self, state: CameraState, u: float, v: float) -> Field:
+        return make_field(self.settings.field, self._planning_mask(state, u, v), (u, v),
+                          self._field_settings)
+
+    # --- fields built ahead: the camera graph's handover points ---------------------------
+    def fetch_graph(self):
+        """Ask the graph service until it answers; after that, updates keep the graph."""
+        graph = self.graphs.fetch(self.ctx)
+        if graph is not None:
+            self._set_handover_points(graph)
+
+    def on_graph_update(self, key: str, update: GraphUpdate):
+        if self.graphs.accept(update.graph):
+            self._set_handover_points(update.graph)
+
+    def _set_handover_points(self, graph: CameraGraph) -> None:
+        """The handover points of ``graph`` in this controller's cameras (where the planner's
+        handover steps lead); fields of points no longer in it are dropped."""
+        points: dict[str, dict[tuple, tuple[float, float]]] = {cam: {} for cam in self.cams}
+        for edge in graph.edges:
+            if edge.src in points:
+                u, v = (float(x) for x in edge.src_px)
+                points[edge.src][_field_key(u, v)] = (u, v)
+        self.handover_points = points
+        for cam, state in self.cams.items():
+            for key in [k for k in state.handover_fields if k not in points[cam]]:
+                del state.handover_fields[key]
+
+    def prepare_handover_field(self):
+        """Build one missing handover-point field while no target is driven (timer): one
+        per tick, so detections and goals wait at most one field build for it."""
+        if self.target is not None and self.target.active:
+            return
+        for cam, points in self.handover_points.items():
+            state = self.cams[cam]
+            if state.mask is None:
+                continue  # reloaded on the next goal for the camera; prepared after that
+            for key, (u, v) in points.items():
+                if key in state.handover_fields:
+                    continue
+                built = state.fields.pop(key, None)  # met as a target already
+                if built is None:
+                    try:
+                        built = self._build_field(state, u, v)
+                    except FieldError as exc:
+                        self.ctx.log.warning("camera %s: no field towards the handover point "
+                                             "(%.1f, %.1f): %s", cam, u, v, exc)
+                state.handover_fields[key] = built
+                return
 
     def _cached(self, state: CameraState, key: tuple, build: Callable[[], Field]) -> Field:
         """The field cached under ``key``, or ``build()``'s, kept as the newest of at most
@@ -1033,6 +1126,15 @@ class Controller:
                                  self.settings.wall_timeout_s)
             return self._finish("failed", t.last_stamp, "lost")
         return None
+
+
+PREPARE_PERIOD_S = 0.05  # s, between two handover-point fields built ahead while idle
+
+
+def _field_key(u: float, v: float) -> tuple[float, float]:
+    """The key a target pixel's field is kept under (a Plan's step and the planner's Goal
+    for the same point, through msgpack, round to the same key)."""
+    return round(u, 2), round(v, 2)
 
 
 GOAL_DETECTION_AGE_NS = 500_000_000  # a detection this much older than a goal is not acted on

@@ -45,17 +45,16 @@ from pathlib import Path
 
 from relay import runtime
 from relay.config import setting
+from relay.graph_client import GraphClient
 from relay.keys import check_name
 from relay.messages import (
     CameraGraph,
     CmdVel,
-    DecodeError,
     Detection,
     Goal,
     GraphUpdate,
     Plan,
     Status,
-    decode,
 )
 from relay.planner import MODES, PlannerError, Relay, RelaySettings, TraversalTimes
 
@@ -148,18 +147,6 @@ class PlannerOperatorSettings:
             weak_sighting_ratio=self.weak_sighting_ratio)
 
 
-def parse_graph_reply(payload: bytes) -> CameraGraph:
-    """A graph reply: JSON (the service's default) or a msgpack CameraGraph/GraphUpdate."""
-    if payload[:1] in (b"{", b" ", b"\n"):
-        return CameraGraph.from_json(payload)
-    msg = decode(payload)
-    if isinstance(msg, GraphUpdate):
-        return msg.graph
-    if isinstance(msg, CameraGraph):
-        return msg
-    raise DecodeError(f"expected a graph, got a {type(msg).__name__} message")
-
-
 class Planner:
     role = "planner"
 
@@ -167,7 +154,7 @@ class Planner:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self.clock = clock
-        self.graph_revision: int | None = None
+        self.graphs = GraphClient(settings.graph_query_timeout_s)
         self.last_detection_wall = clock()
         self.saved_outcomes = 0
         times_kw = {"default_s": settings.default_step_s}
@@ -194,27 +181,19 @@ class Planner:
     # --- the graph --------------------------------------------------------------------------
     def fetch_graph(self):
         """Ask the graph service until it answers; after that, updates keep the graph."""
-        if self.graph_revision is not None or self.ctx.bus is None:
-            return None
-        for key, payload in self.ctx.query(self.ctx.keys.graph(), None,
-                                           self.settings.graph_query_timeout_s):
-            try:
-                graph = parse_graph_reply(payload)
-            except DecodeError as exc:
-                self.ctx.log.warning("graph reply on %s is not a graph: %s", key, exc)
-                continue
-            self.ctx.log.info("camera graph revision %d: %d cameras, %d handovers",
-                              graph.revision, len(graph.nodes), len(graph.edges))
-            return self._graph(graph)
-        return None
+        graph = self.graphs.fetch(self.ctx)
+        return self._set_graph(graph) if graph is not None else None
+
+    @property
+    def graph_revision(self) -> int | None:
+        return self.graphs.revision
 
     def on_graph_update(self, key: str, update: GraphUpdate):
-        return self._graph(update.graph)
-
-    def _graph(self, graph: CameraGraph) -> list:
-        if self.graph_revision is not None and graph.revision < self.graph_revision:
+        if not self.graphs.accept(update.graph):
             return []  # an older graph overtaken by a newer one
-        self.graph_revision = graph.revision
+        return self._set_graph(update.graph)
+
+    def _set_graph(self, graph: CameraGraph) -> list:
         return self._out(self.relay.set_graph(graph))
 
     # --- inputs -----------------------------------------------------------------------------

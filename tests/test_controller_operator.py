@@ -804,3 +804,122 @@ def test_the_controller_learns_the_foreshortening_and_brakes_later_down_the_view
         assert end == "succeeded", learn
         assert math.dist((u, v), (40, 108)) <= 3.0 and overshoot <= 1.0
     assert runs[True][1] < runs[False][1] - 1.0
+
+
+# --- handover fields built ahead (prepare_handovers) ----------------------------------------
+def graph_with(*points, revision=1, cam="7"):
+    """A graph with an edge from ``cam`` to another camera at each handover point."""
+    from relay.messages import CameraGraph, HandoverEdge
+    others = [f"n{i}" for i in range(len(points))]
+    edges = tuple(HandoverEdge(cam, others[i], p, (10.0, 10.0)) for i, p in enumerate(points))
+    return CameraGraph(nodes=tuple(dict.fromkeys(("7", "8", cam, *others))), edges=edges,
+                       revision=revision)
+
+
+def count_builds(monkeypatch):
+    """A list that grows by one for each field the controller builds."""
+    import operators.controller as ctl
+    built: list[tuple[float, float]] = []
+    real = ctl.make_field
+
+    def counting(kind, mask, goal_px, *args, **kw):
+        built.append(tuple(goal_px))
+        return real(kind, mask, goal_px, *args, **kw)
+
+    monkeypatch.setattr(ctl, "make_field", counting)
+    return built
+
+
+def test_handover_fields_are_built_ahead_while_idle_and_a_goal_there_builds_none(
+        mask_dir, monkeypatch):
+    from relay.messages import GraphUpdate
+    built = count_builds(monkeypatch)
+    h = make(mask_dir)
+    points = [(60.25, 100.5), (30.0, 20.0)]
+    h.send(K.graph_update(), GraphUpdate(graph_with(*points)))
+    assert built == []  # nothing built in the update's handler: one per timer tick
+    h.tick("prepare_handover_field")
+    assert len(built) == 1
+    h.tick("prepare_handover_field")
+    h.tick("prepare_handover_field")  # nothing left to build
+    assert sorted(built) == sorted(points)
+    prepared = h.operator.cams["7"].handover_fields[(60.25, 100.5)]
+    # The same field an on-demand build makes (same planning mask and goal).
+    fresh = make(mask_dir, prepare_handovers=False)
+    fresh.send(K.goal(ROBOT), goal("7", 60.25, 100.5))
+    at = np.array([[20.0, 20.0], [140.0, 110.0], [70.0, 60.0]])
+    np.testing.assert_allclose(prepared.values_at(at),
+                               fresh.operator.target.field.values_at(at))
+    built.clear()
+    out = h.send(K.goal(ROBOT), goal("7", 60.25, 100.5, gid="t#1.0"))
+    assert [m.state for m in of(out, Status)] == ["driving"]
+    assert built == []
+    assert h.operator.target.field is prepared
+    # Targets met later do not evict it (it is kept outside the field cache).
+    for i in range(h.operator.settings.field_cache + 2):
+        h.send(K.goal(ROBOT), goal("7", 20.0 + 5 * i, 110.0, gid=f"g{i}"))
+    assert h.operator.cams["7"].handover_fields[(60.25, 100.5)] is prepared
+
+
+def test_handover_fields_wait_while_a_target_is_driven(mask_dir, monkeypatch):
+    from relay.messages import GraphUpdate
+    h = make(mask_dir)
+    h.send(K.goal(ROBOT), goal("7", 60, 100))
+    built = count_builds(monkeypatch)
+    h.send(K.graph_update(), GraphUpdate(graph_with((30.0, 20.0))))
+    h.tick("prepare_handover_field")
+    assert built == []
+    h.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="", u=0, v=0, goal_id="stop", stamp_ns=6))
+    assert h.operator.target is None
+    h.tick("prepare_handover_field")
+    assert built == [(30.0, 20.0)]
+
+
+def test_a_new_graph_drops_fields_of_points_it_no_longer_has(mask_dir):
+    from relay.messages import GraphUpdate
+    h = make(mask_dir)
+    h.send(K.graph_update(), GraphUpdate(graph_with((30.0, 20.0), (60.0, 100.0))))
+    for _ in range(3):
+        h.tick("prepare_handover_field")
+    state = h.operator.cams["7"]
+    assert set(state.handover_fields) == {(30.0, 20.0), (60.0, 100.0)}
+    # An older revision arriving late changes nothing.
+    h.send(K.graph_update(), GraphUpdate(graph_with((90.0, 20.0), revision=0)))
+    assert set(state.handover_fields) == {(30.0, 20.0), (60.0, 100.0)}
+    h.send(K.graph_update(), GraphUpdate(graph_with((60.0, 100.0), (90.0, 20.0), revision=2)))
+    assert set(state.handover_fields) == {(60.0, 100.0)}
+    h.tick("prepare_handover_field")
+    assert set(state.handover_fields) == {(60.0, 100.0), (90.0, 20.0)}
+    # Points of cameras this controller does not control are not prepared.
+    h.send(K.graph_update(), GraphUpdate(graph_with((30.0, 20.0), revision=3, cam="9")))
+    h.tick("prepare_handover_field")
+    assert state.handover_fields == {}
+
+
+def test_a_handover_point_on_an_obstacle_is_reported_once_and_its_goal_fails_as_before(
+        mask_dir, monkeypatch, caplog):
+    from relay.messages import GraphUpdate
+    built = count_builds(monkeypatch)
+    h = make(mask_dir)
+    h.send(K.graph_update(), GraphUpdate(graph_with((110.0, 60.0))))  # inside the block
+    for _ in range(3):
+        h.tick("prepare_handover_field")
+    assert len(built) == 1
+    assert h.operator.cams["7"].handover_fields == {(110.0, 60.0): None}
+    assert sum("no field towards the handover point" in r.message for r in caplog.records) == 1
+    out = h.send(K.goal(ROBOT), goal("7", 110.0, 60.0))
+    assert [m.state for m in of(out, Status)] == ["failed"]
+    assert "bad target in camera 7" in of(out, Status)[0].detail
+
+
+def test_a_reloaded_mask_prepares_its_handover_fields_again(mask_dir, monkeypatch):
+    from relay.messages import GraphUpdate
+    h = make(mask_dir)
+    h.send(K.graph_update(), GraphUpdate(graph_with((30.0, 20.0))))
+    h.tick("prepare_handover_field")
+    state = h.operator.cams["7"]
+    old = state.handover_fields[(30.0, 20.0)]
+    assert h.operator._load(state)
+    assert state.handover_fields == {}
+    h.tick("prepare_handover_field")
+    assert state.handover_fields[(30.0, 20.0)] is not old
