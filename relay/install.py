@@ -53,10 +53,12 @@ indices of each recording); a recording made with the robot out of view gives th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -151,11 +153,52 @@ class CameraBar(ProgressBar):
         super().__call__(f"{self.cam}: {stage}", done, total, info)
 
 
+WORKER_PARENT_POLL_S = 1.0  # s, how often a worker checks that its parent is alive
+WORKER_ORPHAN_GRACE_S = 5.0  # s, an orphaned worker's step has this long to stop, then it exits
+_worker_stopping = False  # set in a worker once it is told to stop: it takes no more cameras
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Make an install worker stop as the parent does: SIGTERM interrupts it like Ctrl-C
+    (its completed steps and collected chunks are kept, as in one process), and it
+    interrupts itself when its parent is gone (killed with SIGKILL, it cannot tell the
+    workers), instead of installing on unwatched for minutes."""
+    def stop(_signum: int, _frame: Any) -> None:
+        global _worker_stopping
+        _worker_stopping = True  # the pool may have queued it another camera already
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WORKER_PARENT_POLL_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+        # The interrupted step has stopped by now (every chunk and step is written
+        # atomically, so even mid-write nothing is lost); the pool's loop would wait for
+        # work from the dead parent forever.
+        time.sleep(WORKER_ORPHAN_GRACE_S)
+        os._exit(130)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _stop_workers(pool: Any) -> None:
+    """SIGTERM to each live worker of ``pool``: a SIGTERM to the parent alone (``kill``, a
+    service manager) does not reach them, as Ctrl-C in a terminal does."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGTERM)
+
+
 def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
     """One camera's whole install in a worker process: (camera, result, error)."""
     import torch
 
     install_dir, cam, collect, train, scenario = job
+    if _worker_stopping:
+        raise KeyboardInterrupt
     torch.set_num_threads(train.threads)  # resolved by install_many: never 0 here
     inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
     try:
@@ -166,8 +209,6 @@ def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
 
 def default_jobs() -> int:
     """Parallel camera installs by default: one per core, at most 4 (each takes ~1.5 GB)."""
-    import os
-
     return max(1, min(4, os.cpu_count() or 1))
 
 
@@ -203,12 +244,15 @@ def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,
     # spawn, not fork: a forked torch (threads, allocator state) is not safe to use.
     ctx = multiprocessing.get_context("spawn")
     say(f"installing {len(cams)} cameras, {jobs} at a time")
-    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx)
+    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx,
+                                                  initializer=_init_worker,
+                                                  initargs=(os.getpid(),))
     try:
         for cam, result, error in pool.map(_install_one, work):
             results[cam] = result if result is not None else error
     except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C reached the workers too
+        _stop_workers(pool)  # each ends its current step's chunk and stops
+        pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown()
     return results

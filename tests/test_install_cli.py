@@ -245,6 +245,66 @@ def test_ctrl_c_stops_a_collection_cleanly_and_the_rerun_continues(children, tmp
     assert {k: v for k, v in _mtimes(chunks(root, "spins")).items() if k in before} == before
 
 
+def _proc_state(pid: int) -> tuple[str, int, bytes] | None:
+    """(state, parent pid, command line) of a process from /proc, None once it is gone."""
+    from pathlib import Path
+
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return None
+    state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+    return state, int(ppid), cmdline
+
+
+def _workers_of(parent: int) -> set[int]:
+    """The install workers (spawned children) of ``parent``."""
+    from pathlib import Path
+
+    found = set()
+    for entry in Path("/proc").iterdir():
+        info = _proc_state(int(entry.name)) if entry.name.isdigit() else None
+        if info and info[1] == parent and b"spawn_main" in info[2]:
+            found.add(int(entry.name))
+    return found
+
+
+def _running(pids: set[int]) -> set[int]:
+    return {p for p in pids if (info := _proc_state(p)) is not None and info[0] != "Z"}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_parallel_install_workers_stop_with_their_parent(children, tmp_path, sig):
+    """A SIGTERM to `relay install all` alone (``kill``, a service manager; Ctrl-C in a
+    terminal reaches the workers too) stops its workers at once and exits 130, and no
+    camera queued behind them is started; killed with SIGKILL it cannot tell them, and
+    they stop by themselves when they see their parent gone. Either way what was
+    collected stays valid on disk."""
+    from tests.support import eventually
+
+    proc = children.relay("install", "all", "--scenario", "two_rooms", "--dir",
+                          str(tmp_path), "--jobs", "2", "--collect", "n_spins=10",
+                          "--collect", "spin_turns=3.0", "--collect", "n_negatives=10")
+    assert children.wait_for(proc, "] 1/10", timeout=120)  # a worker collects its spins
+    workers = _workers_of(proc.pid)
+    assert len(workers) == 2
+    proc.send_signal(sig)
+    text = children.output(proc, timeout=60)
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 130, text
+        assert "relay install: interrupted;" in text and "Traceback" not in text
+    stopped = eventually(lambda: not _running(workers), timeout=60)
+    assert stopped, f"workers still running after their parent stopped: {_running(workers)}"
+    assert not (tmp_path / "models").exists() or not list((tmp_path / "models").glob("*.pt"))
+    for cam in ("A", "B"):
+        root = tmp_path / "data" / cam
+        for p in chunks(root, "spins"):
+            install.validate_chunk(p, ("boxes", "centers"))
+        assert not list(root.glob(".*.tmp"))
+    assert not (tmp_path / "data" / "C").exists()  # never started
+
+
 def test_progress_bar_redraws_one_line_on_a_terminal_and_prints_lines_otherwise():
     class Stream:
         def __init__(self, tty):
