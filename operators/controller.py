@@ -37,8 +37,11 @@ per camera) for the same pixel met again (``--field geodesic`` by default,
 follows the camera graph (asked for on ``graph`` until the service answers, then
 ``graph/update``) and, while no target is driven, builds the fields towards the graph's
 handover points in its cameras ahead, one per timer tick: a traversal that starts with a
-handover moves without building one. On every seen detection of the camera in control it
-runs :class:`relay.control.HeadingController` and publishes a
+handover moves without building one (with the planner's defaults: an aimed or crossing
+step's field depends on the next target and is built when the step comes; a camera whose
+mask is not loaded yet is prepared after its first goal loads it). On every seen
+detection of the camera in control it runs :class:`relay.control.HeadingController` and
+publishes a
 :class:`~relay.messages.CmdVel` stamped with the detection's stamp (seq increasing). A
 detection without a heading uses the direction of motion since the previous seen detection
 (when the robot moved at least 1 px); without either, it publishes nothing for that
@@ -566,7 +569,10 @@ class Controller:
 
     # --- fields built ahead: the camera graph's handover points ---------------------------
     def fetch_graph(self):
-        """Ask the graph service until it answers; after that, updates keep the graph."""
+        """Ask the graph service until it answers; after that, updates keep the graph. Not
+        while a target is driven: a slow reply would hold up the detections steered by."""
+        if self.target is not None and self.target.active:
+            return
         graph = self.graphs.fetch(self.ctx)
         if graph is not None:
             self._set_handover_points(graph)
@@ -604,7 +610,7 @@ class Controller:
                 if built is None:
                     try:
                         built = self._build_field(state, u, v)
-                    except FieldError as exc:
+                    except Exception as exc:  # a bad point must not fail every tick
                         self.ctx.log.warning("camera %s: no field towards the handover point "
                                              "(%.1f, %.1f): %s", cam, u, v, exc)
                 state.handover_fields[key] = built

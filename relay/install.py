@@ -155,56 +155,69 @@ class CameraBar(ProgressBar):
 
 WORKER_PARENT_POLL_S = 1.0  # s, how often a worker checks that its parent is alive
 WORKER_ORPHAN_GRACE_S = 5.0  # s, an orphaned worker's step has this long to stop, then it exits
-_worker_stopping = False  # set in a worker once it is told to stop: it takes no more cameras
+# This worker process's state: told to stop (it takes no more cameras), installing one now.
+_worker_stopping = False
+_worker_installing = False
 
 
 def _init_worker(parent_pid: int) -> None:
-    """Make an install worker stop as the parent does: SIGTERM interrupts it like Ctrl-C
-    (its completed steps and collected chunks are kept, as in one process), and it
-    interrupts itself when its parent is gone (killed with SIGKILL, it cannot tell the
-    workers), instead of installing on unwatched for minutes."""
+    """Make an install worker stop as the parent does: SIGTERM (or SIGINT) interrupts the
+    camera it installs like Ctrl-C (its completed steps and collected chunks are kept, as
+    in one process), and it interrupts itself when its parent is gone (killed with
+    SIGKILL, it cannot tell the workers) instead of installing on unwatched for minutes."""
+
     def stop(_signum: int, _frame: Any) -> None:
         global _worker_stopping
-        _worker_stopping = True  # the pool may have queued it another camera already
-        raise KeyboardInterrupt
+        if _worker_stopping:
+            return  # one interrupt: Ctrl-C and the parent's SIGTERM must not cut clean-up
+        _worker_stopping = True
+        if _worker_installing:
+            raise KeyboardInterrupt
+        # Idle in the pool's queue: _install_one refuses the next camera, if any comes.
 
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
 
     def watch() -> None:
         while os.getppid() == parent_pid:
             time.sleep(WORKER_PARENT_POLL_S)
         os.kill(os.getpid(), signal.SIGTERM)
-        # The interrupted step has stopped by now (every chunk and step is written
-        # atomically, so even mid-write nothing is lost); the pool's loop would wait for
-        # work from the dead parent forever.
+        # Every chunk and step is written atomically, so a step still running when the
+        # grace ends (stuck in a long native call) loses at most its unwritten part; the
+        # pool's loop would otherwise wait for work from the dead parent forever.
         time.sleep(WORKER_ORPHAN_GRACE_S)
         os._exit(130)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def _stop_workers(pool: Any) -> None:
-    """SIGTERM to each live worker of ``pool``: a SIGTERM to the parent alone (``kill``, a
-    service manager) does not reach them, as Ctrl-C in a terminal does."""
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
-        if proc.is_alive():
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(proc.pid, signal.SIGTERM)
+def _stop_workers() -> None:
+    """SIGTERM to each live worker process of this one: a SIGTERM to the parent alone
+    (``kill``, a service manager) does not reach them, as Ctrl-C in a terminal does."""
+    import multiprocessing
+
+    for proc in multiprocessing.active_children():
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(proc.pid, signal.SIGTERM)
 
 
 def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
     """One camera's whole install in a worker process: (camera, result, error)."""
     import torch
 
+    global _worker_installing
     install_dir, cam, collect, train, scenario = job
-    if _worker_stopping:
-        raise KeyboardInterrupt
-    torch.set_num_threads(train.threads)  # resolved by install_many: never 0 here
-    inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
+    _worker_installing = True  # before the check: a stop from here on interrupts
     try:
+        if _worker_stopping:
+            raise KeyboardInterrupt  # queued before the stop: not started
+        torch.set_num_threads(train.threads)  # resolved by install_many: never 0 here
+        inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
         return cam, inst.camera(cam), ""
     except InstallError as exc:
         return cam, None, str(exc)
+    finally:
+        _worker_installing = False
 
 
 def default_jobs() -> int:
@@ -250,9 +263,12 @@ def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,
     try:
         for cam, result, error in pool.map(_install_one, work):
             results[cam] = result if result is not None else error
-    except BaseException:
-        _stop_workers(pool)  # each ends its current step's chunk and stops
+    except KeyboardInterrupt:
+        _stop_workers()  # each stops its camera (as on Ctrl-C) and takes no other
         pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)  # the cameras running finish
         raise
     pool.shutdown()
     return results

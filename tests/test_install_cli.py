@@ -4,6 +4,7 @@ real-camera path (record a spin from the network, train from a hand-made label f
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 
@@ -288,14 +289,18 @@ def test_parallel_install_workers_stop_with_their_parent(children, tmp_path, sig
                           "--collect", "spin_turns=3.0", "--collect", "n_negatives=10")
     assert children.wait_for(proc, "] 1/10", timeout=120)  # a worker collects its spins
     workers = _workers_of(proc.pid)
-    assert len(workers) == 2
-    proc.send_signal(sig)
-    text = children.output(proc, timeout=60)
-    if sig == signal.SIGTERM:
-        assert proc.returncode == 130, text
-        assert "relay install: interrupted;" in text and "Traceback" not in text
-    stopped = eventually(lambda: not _running(workers), timeout=60)
-    assert stopped, f"workers still running after their parent stopped: {_running(workers)}"
+    try:
+        assert len(workers) == 2
+        proc.send_signal(sig)
+        text = children.output(proc, timeout=60)
+        if sig == signal.SIGTERM:
+            assert proc.returncode == 130, text
+            assert "relay install: interrupted;" in text and "Traceback" not in text
+        stopped = eventually(lambda: not _running(workers), timeout=60)
+        assert stopped, f"workers still running after their parent stopped: {_running(workers)}"
+    finally:
+        for pid in _running(workers):  # a failed test leaves no worker installing on
+            os.kill(pid, signal.SIGKILL)
     assert not (tmp_path / "models").exists() or not list((tmp_path / "models").glob("*.pt"))
     for cam in ("A", "B"):
         root = tmp_path / "data" / cam
