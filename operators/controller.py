@@ -134,9 +134,9 @@ class ControllerOperatorSettings:
     field: str = setting("geodesic", "navigation field: geodesic (no local minima) or "
                                      "potential (the paper's)")
     clearance_weight_px: float = setting(
-        _GEODESIC.clearance_weight_px, "geodesic field: extra travel cost near obstacles, "
-                                       "k in cost = 1 + k*max(0, 1/clearance - 1/cutoff) "
-                                       "(px; 0 = shortest paths, larger = wider berth)")
+        2.0, "geodesic field: extra travel cost near obstacles, k in cost = 1 + "
+             "k*max(0, 1/clearance - 1/cutoff) (px; 0 = shortest paths, larger = wider "
+             "berth; the field's own default is 6, the relay's paths are shorter at 2)")
     clearance_cutoff_px: float = setting(
         _GEODESIC.clearance_cutoff_px, "geodesic field: the cutoff in that cost, the clearance "
                                        "(px) beyond which travel costs no extra")

@@ -128,7 +128,7 @@ def test_seen_detection_gives_pd_command_with_detection_stamp(mask_dir):
     assert isinstance(cmd, CmdVel) and cmd.robot == ROBOT and cmd.cam == "7"
     assert cmd.stamp_ns == 1 * S
     reference = HeadingController(h.operator.settings.controller_settings())
-    fld = make_field("geodesic", open_mask(), (40, 100))
+    fld = make_field("geodesic", open_mask(), (40, 100), h.operator.settings.field_settings())
     ref = reference.step((40.0, 20.0), 0.0, 1 * S, fld)
     assert cmd.w == pytest.approx(ref.w) and cmd.v == pytest.approx(ref.v)
     assert cmd.w < 0
@@ -371,7 +371,8 @@ def test_heading_from_motion_when_detector_has_none(mask_dir):
     assert (first.v, first.w) == (0.0, 0.0)  # cannot steer yet, never driven: a stop
     [(_, cmd)] = h.send(K.detection("7"), det("7", 1.1, (40.0, 33.0), heading=None))
     ref = HeadingController(h.operator.settings.controller_settings()).step(
-        (40.0, 33.0), math.pi / 2, int(1.1 * S), make_field("geodesic", open_mask(), (40, 100)))
+        (40.0, 33.0), math.pi / 2, int(1.1 * S),
+        make_field("geodesic", open_mask(), (40, 100), h.operator.settings.field_settings()))
     assert cmd.w == pytest.approx(ref.w)  # heading = direction of motion (down the image)
 
 
@@ -382,7 +383,7 @@ def test_heading_from_motion_overrides_a_detector_that_disagrees(mask_dir):
              heading_gain=1.0)
     h.send(K.goal(ROBOT), goal("7", 40, 110))
     ref = HeadingController(h.operator.settings.controller_settings())
-    fld = make_field("geodesic", open_mask(), (40, 110))
+    fld = make_field("geodesic", open_mask(), (40, 110), h.operator.settings.field_settings())
     cmds = []
     for k in range(10):  # the robot really moves +v 2 px per frame
         truth_heading = math.pi / 2
@@ -669,7 +670,8 @@ def test_clearance_cutoff_reaches_the_field_and_is_checked(mask_dir):
     a cutoff of 1 px or less is refused."""
     values = {}
     for cut in (10.0, 40.0):
-        fld = field_towards(mask_dir, (60.0, 10.0), clearance_cutoff_px=cut)
+        fld = field_towards(mask_dir, (60.0, 10.0), clearance_cutoff_px=cut,
+                            clearance_weight_px=6.0)
         assert fld.settings.clearance_cutoff_px == cut
         values[cut] = fld.value(24.0, 100.0)  # 20 px from the left wall
     straight = math.dist((24.0, 100.0), (60.0, 10.0))
