@@ -450,9 +450,14 @@ class Controller:
             ctx.every(PREPARE_PERIOD_S, self.prepare_handover_field)
 
     def on_start(self):
-        """Ask for the graph at once (prepare_handovers): its fields are then built before
-        the first goal."""
-        return self.fetch_graph() if self.settings.prepare_handovers and self.cams else None
+        """Ask for the graph at once and build every handover point's field (with
+        prepare_handovers): the runner reports the controller ready only after this, so a
+        first goal finds them built. Later graphs are prepared by the timer."""
+        if not (self.settings.prepare_handovers and self.cams):
+            return
+        self.fetch_graph()
+        while self._prepare_one():
+            pass
 
     def _load(self, state: CameraState) -> bool:
         s = self.settings
@@ -594,11 +599,16 @@ class Controller:
             for key in [k for k in state.handover_fields if k not in points[cam]]:
                 del state.handover_fields[key]
 
-    def prepare_handover_field(self):
+    def prepare_handover_field(self) -> None:
         """Build one missing handover-point field while no target is driven (timer): one
         per tick, so detections and goals wait at most one field build for it."""
+        self._prepare_one()
+
+    def _prepare_one(self) -> bool:
+        """Build one missing handover-point field unless a target is driven; whether one was
+        built (or failed to build)."""
         if self.target is not None and self.target.active:
-            return
+            return False
         for cam, points in self.handover_points.items():
             state = self.cams[cam]
             if state.mask is None:
@@ -614,7 +624,8 @@ class Controller:
                         self.ctx.log.warning("camera %s: no field towards the handover point "
                                              "(%.1f, %.1f): %s", cam, u, v, exc)
                 state.handover_fields[key] = built
-                return
+                return True
+        return False
 
     def _cached(self, state: CameraState, key: tuple, build: Callable[[], Field]) -> Field:
         """The field cached under ``key``, or ``build()``'s, kept as the newest of at most

@@ -311,14 +311,16 @@ class Runner:
             for served in ctx.served:
                 self._handles.append(self.bus.serve(
                     served.key_expr, lambda r, s=served: self._on_query(s, r)))
+            on_start = getattr(self.operator, "on_start", None)
+            if on_start:
+                self._publish(ctx._call("on_start", on_start))
+            # Served once on_start has run: an answer on the stats key means the operator is
+            # ready (subscribed, and done with what it prepares at start).
             self._handles.append(self.bus.serve(ctx.keys.stats(ctx.role, ctx.ident),
                                                 self._answer_stats))
             now = time.monotonic()
             for timer in ctx.timers:
                 timer.next_due = now + timer.period_s
-            on_start = getattr(self.operator, "on_start", None)
-            if on_start:
-                self._publish(ctx._call("on_start", on_start))
             log.info("%s/%s running", ctx.role, ctx.ident)
             self.started.set()
             self._loop()

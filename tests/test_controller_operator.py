@@ -925,3 +925,21 @@ def test_a_reloaded_mask_prepares_its_handover_fields_again(mask_dir, monkeypatc
     assert state.handover_fields == {}
     h.tick("prepare_handover_field")
     assert state.handover_fields[(30.0, 20.0)] is not old
+
+
+def test_on_start_builds_every_handover_field_before_the_controller_is_ready(
+        mask_dir, monkeypatch):
+    """At start (the runner answers on the stats key only after on_start) the controller
+    builds the fields of every handover point of the graph it was given, not one per tick:
+    a first goal right after start finds them."""
+    from relay.messages import GraphUpdate
+    built = count_builds(monkeypatch)
+    h = make(mask_dir)
+    points = [(60.25, 100.5), (30.0, 20.0), (140.0, 100.0)]
+    h.send(K.graph_update(), GraphUpdate(graph_with(*points)))
+    h.operator.on_start()  # no bus in the harness: the graph above is the one it has
+    assert sorted(built) == sorted(points)
+    assert set(h.operator.cams["7"].handover_fields) == set(points)
+    built.clear()
+    h.send(K.goal(ROBOT), goal("7", 30.0, 20.0, gid="t#1.0"))
+    assert built == []

@@ -218,3 +218,39 @@ def test_timers_run_under_a_constant_stream_of_input():
     bus.publish(K.goal("r"), m.encode(m.Goal("r", "3", 1.0, 2.0)), latest_only=False)
     thread.join(10)
     assert not thread.is_alive() and op.ticks == 5 and op.inputs > 0
+
+
+def test_the_stats_key_answers_only_once_on_start_has_run():
+    """An answer on the stats key means ready: on_start (where an operator prepares what a
+    first input needs, e.g. the controller's handover fields) has finished."""
+    import threading
+
+    from relay.runtime import Runner
+
+    class SlowStart(Recorder):
+        def __init__(self) -> None:
+            super().__init__()
+            self.entered, self.release = threading.Event(), threading.Event()
+            self.during: list = []
+
+        def on_start(self):
+            self.during = bus.query(K.stats("recorder", "t1"))  # asked while starting
+            self.entered.set()
+            self.release.wait(10)
+
+    bus, op = FakeBus(), SlowStart()
+    runner = Runner(op, bus, keys=K, ident="t1", install_signals=False)
+    thread = threading.Thread(target=runner.run, daemon=True)
+    thread.start()
+    try:
+        assert op.entered.wait(5)
+        assert op.during == [] and bus.query(K.stats("recorder", "t1")) == []
+        assert not runner.started.is_set()
+        op.release.set()
+        assert runner.started.wait(5)
+        [(_, stats)] = bus.query(K.stats("recorder", "t1"))
+        assert b'"role": "recorder"' in stats
+    finally:
+        op.release.set()
+        runner.request_stop()
+        thread.join(5)
