@@ -403,6 +403,13 @@ class CameraState:
     foreshortening: collections.deque = field(
         default_factory=lambda: collections.deque(maxlen=FORESHORTENING_SAMPLES))
 
+    def forget_derived(self) -> None:
+        """Drop everything made from the mask (a new mask, or none): its erosion, clearance
+        map and fields."""
+        self.eroded = self.clearance = None
+        self.fields.clear()
+        self.handover_fields.clear()
+
 
 class Controller:
     role = "controller"
@@ -476,14 +483,12 @@ class Controller:
                 state.mask = self._query_mask(state.cam)
                 source = self.ctx.keys.info(state.cam)
         except DrivableError as exc:
-            state.mask, state.error, state.eroded, state.clearance = None, str(exc), None, None
-            state.fields.clear()
-            state.handover_fields.clear()
+            state.mask, state.error = None, str(exc)
+            state.forget_derived()
             self.ctx.log.warning("camera %s is not controllable: %s", state.cam, exc)
             return False
-        state.error, state.eroded, state.clearance = "", None, None
-        state.fields.clear()
-        state.handover_fields.clear()  # built again by prepare_handover_field
+        state.error = ""
+        state.forget_derived()  # handover fields: built again by prepare_handover_field
         self.ctx.log.info("camera %s: drivable mask %dx%d loaded from %s", state.cam,
                           state.mask.shape[1], state.mask.shape[0], source)
         return True

@@ -13,7 +13,17 @@ from relay.drivable import save_mask
 from relay.fakebus import OperatorHarness
 from relay.field import make_field
 from relay.keys import Keys
-from relay.messages import CmdVel, Detection, Goal, Plan, PlanStep, Status
+from relay.messages import (
+    CameraGraph,
+    CmdVel,
+    Detection,
+    Goal,
+    GraphUpdate,
+    HandoverEdge,
+    Plan,
+    PlanStep,
+    Status,
+)
 
 K = Keys()
 ROBOT = "tb2"
@@ -811,7 +821,6 @@ def test_the_controller_learns_the_foreshortening_and_brakes_later_down_the_view
 # --- handover fields built ahead (prepare_handovers) ----------------------------------------
 def graph_with(*points, revision=1, cam="7"):
     """A graph with an edge from ``cam`` to another camera at each handover point."""
-    from relay.messages import CameraGraph, HandoverEdge
     others = [f"n{i}" for i in range(len(points))]
     edges = tuple(HandoverEdge(cam, others[i], p, (10.0, 10.0)) for i, p in enumerate(points))
     return CameraGraph(nodes=tuple(dict.fromkeys(("7", "8", cam, *others))), edges=edges,
@@ -834,7 +843,6 @@ def count_builds(monkeypatch):
 
 def test_handover_fields_are_built_ahead_while_idle_and_a_goal_there_builds_none(
         mask_dir, monkeypatch):
-    from relay.messages import GraphUpdate
     built = count_builds(monkeypatch)
     h = make(mask_dir)
     points = [(60.25, 100.5), (30.0, 20.0)]
@@ -864,7 +872,6 @@ def test_handover_fields_are_built_ahead_while_idle_and_a_goal_there_builds_none
 
 
 def test_handover_fields_wait_while_a_target_is_driven(mask_dir, monkeypatch):
-    from relay.messages import GraphUpdate
     h = make(mask_dir)
     h.send(K.goal(ROBOT), goal("7", 60, 100))
     built = count_builds(monkeypatch)
@@ -878,7 +885,6 @@ def test_handover_fields_wait_while_a_target_is_driven(mask_dir, monkeypatch):
 
 
 def test_a_new_graph_drops_fields_of_points_it_no_longer_has(mask_dir):
-    from relay.messages import GraphUpdate
     h = make(mask_dir)
     h.send(K.graph_update(), GraphUpdate(graph_with((30.0, 20.0), (60.0, 100.0))))
     for _ in range(3):
@@ -900,7 +906,6 @@ def test_a_new_graph_drops_fields_of_points_it_no_longer_has(mask_dir):
 
 def test_a_handover_point_on_an_obstacle_is_reported_once_and_its_goal_fails_as_before(
         mask_dir, monkeypatch, caplog):
-    from relay.messages import GraphUpdate
     built = count_builds(monkeypatch)
     h = make(mask_dir)
     h.send(K.graph_update(), GraphUpdate(graph_with((110.0, 60.0))))  # inside the block
@@ -915,7 +920,6 @@ def test_a_handover_point_on_an_obstacle_is_reported_once_and_its_goal_fails_as_
 
 
 def test_a_reloaded_mask_prepares_its_handover_fields_again(mask_dir, monkeypatch):
-    from relay.messages import GraphUpdate
     h = make(mask_dir)
     h.send(K.graph_update(), GraphUpdate(graph_with((30.0, 20.0))))
     h.tick("prepare_handover_field")
@@ -932,7 +936,6 @@ def test_on_start_builds_every_handover_field_before_the_controller_is_ready(
     """At start (the runner answers on the stats key only after on_start) the controller
     builds the fields of every handover point of the graph it was given, not one per tick:
     a first goal right after start finds them."""
-    from relay.messages import GraphUpdate
     built = count_builds(monkeypatch)
     h = make(mask_dir)
     points = [(60.25, 100.5), (30.0, 20.0), (140.0, 100.0)]

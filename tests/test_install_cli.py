@@ -7,10 +7,12 @@ import json
 import os
 import signal
 import threading
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from support import eventually
 
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
@@ -248,8 +250,6 @@ def test_ctrl_c_stops_a_collection_cleanly_and_the_rerun_continues(children, tmp
 
 def _proc_state(pid: int) -> tuple[str, int, bytes] | None:
     """(state, parent pid, command line) of a process from /proc, None once it is gone."""
-    from pathlib import Path
-
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
@@ -261,8 +261,6 @@ def _proc_state(pid: int) -> tuple[str, int, bytes] | None:
 
 def _workers_of(parent: int) -> set[int]:
     """The install workers (spawned children) of ``parent``."""
-    from pathlib import Path
-
     found = set()
     for entry in Path("/proc").iterdir():
         info = _proc_state(int(entry.name)) if entry.name.isdigit() else None
@@ -282,8 +280,6 @@ def test_parallel_install_workers_stop_with_their_parent(children, tmp_path, sig
     camera queued behind them is started; killed with SIGKILL it cannot tell them, and
     they stop by themselves when they see their parent gone. Either way what was
     collected stays valid on disk."""
-    from tests.support import eventually
-
     proc = children.relay("install", "all", "--scenario", "two_rooms", "--dir",
                           str(tmp_path), "--jobs", "2", "--collect", "n_spins=10",
                           "--collect", "spin_turns=3.0", "--collect", "n_negatives=10")
