@@ -114,7 +114,10 @@ class Stack:
     """Child ``relay`` processes on one router, their output in ``log_dir/<name>.log``.
 
     :meth:`close` stops them in reverse order of start: SIGINT (a clean stop), then SIGKILL
-    for any that has not exited after ``grace_s``.
+    for any that has not exited after ``grace_s``. An interrupt (SIGINT, SIGTERM) that comes
+    while they are being stopped (a second Ctrl-C, a kill after the first) cuts the grace
+    short, but every child is still stopped and waited for before the interrupt is raised:
+    raised at once, it would leave the rest running.
     """
 
     def __init__(self, log_dir: Path, grace_s: float = 10.0) -> None:
@@ -154,20 +157,42 @@ class Stack:
                 return
 
     def _stop(self, procs: list[subprocess.Popen]) -> None:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + self.grace_s
-        for proc in procs:
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+        hurry = threading.Event()  # an interrupt came while stopping
+        with _interrupts_deferred(hurry):
+            for proc in procs:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + self.grace_s
+            for proc in procs:
+                while (proc.poll() is None and not hurry.is_set()
+                       and time.monotonic() < deadline):
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        proc.wait(0.1)
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait(10)
+        if hurry.is_set():
+            raise KeyboardInterrupt
 
     def close(self) -> None:
         self._stop([p for _n, p in reversed(self.procs)])
         self.procs.clear()
+
+
+@contextlib.contextmanager
+def _interrupts_deferred(flag: threading.Event):
+    """SIGINT and SIGTERM only set ``flag`` inside the block (main thread only: elsewhere
+    signals are the main thread's anyway); the previous handlers come back after it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, lambda _signum, _frame: flag.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 # -- preparation ----------------------------------------------------------------------------------

@@ -6,6 +6,11 @@ import itertools
 import json
 import math
 import random
+import signal
+import subprocess
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -341,3 +346,48 @@ def test_watch_measures_the_true_path_between_two_stamps(two_rooms):
         free, free, watch.path(100, 400))
     assert human_m == 0.0
     assert extra_s == pytest.approx(12.0 / two_rooms.scenario.robot.max_linear)
+
+
+def test_an_interrupt_while_stopping_still_stops_every_child(tmp_path):
+    """A second interrupt while the children are being stopped (a kill after Ctrl-C) used to
+    leave the rest running: it now cuts the grace short, kills and waits for every child,
+    and is raised after."""
+    # Children that ignore the clean stop (SIGINT) and say when it came.
+    code = ("import pathlib, signal, sys, time\n"
+            "signal.signal(signal.SIGINT, lambda *a: pathlib.Path(sys.argv[1]).touch())\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(120)\n")
+    stack = Stack(tmp_path / "logs", grace_s=60.0)
+    marks = [tmp_path / f"sigint-{i}" for i in range(2)]
+    for i, mark in enumerate(marks):
+        proc = subprocess.Popen([sys.executable, "-c", code, str(mark)],
+                                stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "ready"  # its handler is in place
+        stack.procs.append((f"child-{i}", proc))
+    procs = [p for _n, p in stack.procs]
+    main = threading.main_thread().ident
+
+    def interrupt_once_both_were_asked_to_stop():
+        deadline = time.monotonic() + 30
+        while not all(m.exists() for m in marks) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        signal.pthread_kill(main, signal.SIGTERM)  # the handlers of close() are in place
+
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    helper = threading.Thread(target=interrupt_once_both_were_asked_to_stop)
+    try:
+        helper.start()
+        started = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            stack.close()
+        assert time.monotonic() - started < 30  # not the 60 s grace
+        assert all(p.poll() is not None for p in procs)
+        assert all(m.exists() for m in marks)
+    finally:
+        helper.join(30)
+        signal.signal(signal.SIGTERM, previous)
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait(10)
+            p.stdout.close()
