@@ -166,11 +166,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
 #: The main job's experiment: the default building, one destination cycle, an install
 #: short enough for a fresh machine (see README, "The paper's experiment"). Training is
 #: bounded by steps, not by CPU seconds, so the detectors do not depend on the machine's
-#: load (a loaded machine gets fewer steps per CPU second); the seconds are a backstop.
+#: load; the seconds are a backstop far out of reach (a step costs more CPU time on a busy
+#: machine: at 120 s, the orientation training of an install run beside other work
+#: stopped at step 1001 of 1200, and a different detector came out).
 DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "150",
                    "--train", "max_steps=300", "--train", "orientation_steps=1200",
                    "--train", "refiner_steps=900",
-                   "--train", "max_seconds=120")
+                   "--train", "max_seconds=600")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

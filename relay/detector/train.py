@@ -550,8 +550,12 @@ class _Loop:
     """Steps, evaluation, early stopping and time budget for one model.
 
     The budget is CPU time of this process, not wall time: on a machine shared with other
-    work a model gets the same training as on an idle one (it only takes longer), and on an
-    idle machine with one thread the two are the same.
+    work a model gets about the same training as on an idle one, and on an idle machine
+    with one thread the two are the same. About: a step costs more CPU time when other
+    processes share the caches and memory, so a budget that binds (it also shortens the
+    learning-rate schedule, which follows the larger of the step and the time fraction)
+    trains differently under load. Where repeatable models matter, bound by steps and keep
+    the budget out of reach (as ``relay demo`` does).
     """
 
     def __init__(self, name: str, params: Any, s: TrainSettings, cb: Callback | None,
