@@ -114,10 +114,10 @@ class Stack:
     """Child ``relay`` processes on one router, their output in ``log_dir/<name>.log``.
 
     :meth:`close` stops them in reverse order of start: SIGINT (a clean stop), then SIGKILL
-    for any that has not exited after ``grace_s``. An interrupt (SIGINT, SIGTERM) that comes
-    while they are being stopped (a second Ctrl-C, a kill after the first) cuts the grace
-    short, but every child is still stopped and waited for before the interrupt is raised:
-    raised at once, it would leave the rest running.
+    for any that has not exited after ``grace_s``. Once it has begun, an interrupt (SIGINT,
+    SIGTERM: a second Ctrl-C, a kill after the first) cuts the grace short, but every child
+    is still stopped and waited for before the interrupt is raised: raised at once, it
+    would leave the rest running.
     """
 
     def __init__(self, log_dir: Path, grace_s: float = 10.0) -> None:
@@ -170,7 +170,8 @@ class Stack:
                         proc.wait(0.1)
                 if proc.poll() is None:
                     proc.kill()
-                    proc.wait(10)
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        proc.wait(10)  # one stuck in the kernel: go on with the others
         if hurry.is_set():
             raise KeyboardInterrupt
 
@@ -186,13 +187,19 @@ def _interrupts_deferred(flag: threading.Event):
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {sig: signal.signal(sig, lambda _signum, _frame: flag.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, lambda _signum, _frame: flag.set()) for sig in sigs}
     try:
         yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        # Blocked while the handlers go back: a signal between two restores would run the
+        # first one restored (raising here) and leave the other one ours.
+        signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+        try:
+            for sig, handler in previous.items():
+                signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, sigs)
 
 
 # -- preparation ----------------------------------------------------------------------------------
@@ -702,11 +709,13 @@ class Experiment:
             self.timings["protocol_s"] = time.perf_counter() - t4
             stack.check()
         finally:
-            undeclare_all(handles)
-            if bus is not None:
-                with contextlib.suppress(Exception):
-                    bus.close()
-            stack.close()
+            try:  # an interrupt in here must not skip stopping the processes
+                undeclare_all(handles)
+                if bus is not None:
+                    with contextlib.suppress(Exception):
+                        bus.close()
+            finally:
+                stack.close()
         return result
 
     def _open_bus(self, bus_cls: Any, options_cls: Any, endpoint: str) -> Any:
@@ -929,7 +938,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         exp = Experiment(s)
         result = exp.run()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        if isinstance(exc.__context__, (RunError, ExperimentError)):  # while failing anyway
+            print(f"relay experiment: error: {exc.__context__}", file=sys.stderr, flush=True)
         print("relay experiment: interrupted; every process stopped, cached steps kept",
               file=sys.stderr, flush=True)
         return 130

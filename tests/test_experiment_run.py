@@ -359,23 +359,25 @@ def test_an_interrupt_while_stopping_still_stops_every_child(tmp_path):
             "time.sleep(120)\n")
     stack = Stack(tmp_path / "logs", grace_s=60.0)
     marks = [tmp_path / f"sigint-{i}" for i in range(2)]
-    for i, mark in enumerate(marks):
-        proc = subprocess.Popen([sys.executable, "-c", code, str(mark)],
-                                stdout=subprocess.PIPE, text=True)
-        assert proc.stdout.readline().strip() == "ready"  # its handler is in place
-        stack.procs.append((f"child-{i}", proc))
-    procs = [p for _n, p in stack.procs]
     main = threading.main_thread().ident
+    cancel = threading.Event()
 
     def interrupt_once_both_were_asked_to_stop():
-        deadline = time.monotonic() + 30
-        while not all(m.exists() for m in marks) and time.monotonic() < deadline:
-            time.sleep(0.02)
+        while not all(m.exists() for m in marks):
+            if cancel.wait(0.02):
+                return  # the test failed before close(): no signal into the rest of pytest
         signal.pthread_kill(main, signal.SIGTERM)  # the handlers of close() are in place
 
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
     helper = threading.Thread(target=interrupt_once_both_were_asked_to_stop)
+    procs: list[subprocess.Popen] = []
     try:
+        for i, mark in enumerate(marks):
+            proc = subprocess.Popen([sys.executable, "-c", code, str(mark)],
+                                    stdout=subprocess.PIPE, text=True)
+            procs.append(proc)
+            assert proc.stdout.readline().strip() == "ready"  # its handler is in place
+            stack.procs.append((f"child-{i}", proc))
         helper.start()
         started = time.monotonic()
         with pytest.raises(KeyboardInterrupt):
@@ -384,7 +386,9 @@ def test_an_interrupt_while_stopping_still_stops_every_child(tmp_path):
         assert all(p.poll() is not None for p in procs)
         assert all(m.exists() for m in marks)
     finally:
-        helper.join(30)
+        cancel.set()
+        if helper.is_alive():
+            helper.join(30)
         signal.signal(signal.SIGTERM, previous)
         for p in procs:
             if p.poll() is None:
