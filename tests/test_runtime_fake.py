@@ -206,6 +206,8 @@ def test_timers_run_under_a_constant_stream_of_input():
             return key, goal  # feeds itself: there is always input waiting
 
         def tick(self):
+            if not self.inputs:  # ticks count once the stream has begun (the test thread
+                return  # may publish the first input after several ticks on a busy machine)
             self.ticks += 1
             if self.ticks == 5:
                 self.ctx.stop(0)
