@@ -58,6 +58,7 @@ from relay.experiment import (
     TraversalRecord,
     run_protocol,
 )
+from relay.interrupts import interrupts_handled
 
 END_STATES = ("succeeded", "failed", "aborted")
 ROBOT = "tb2"
@@ -158,7 +159,7 @@ class Stack:
 
     def _stop(self, procs: list[subprocess.Popen]) -> None:
         hurry = threading.Event()  # an interrupt came while stopping
-        with _interrupts_deferred(hurry):
+        with interrupts_handled(hurry.set):
             for proc in procs:
                 if proc.poll() is None:
                     proc.send_signal(signal.SIGINT)
@@ -178,28 +179,6 @@ class Stack:
     def close(self) -> None:
         self._stop([p for _n, p in reversed(self.procs)])
         self.procs.clear()
-
-
-@contextlib.contextmanager
-def _interrupts_deferred(flag: threading.Event):
-    """SIGINT and SIGTERM only set ``flag`` inside the block (main thread only: elsewhere
-    signals are the main thread's anyway); the previous handlers come back after it."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    sigs = (signal.SIGINT, signal.SIGTERM)
-    previous = {sig: signal.signal(sig, lambda _signum, _frame: flag.set()) for sig in sigs}
-    try:
-        yield
-    finally:
-        # Blocked while the handlers go back: a signal between two restores would run the
-        # first one restored (raising here) and leave the other one ours.
-        signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-        try:
-            for sig, handler in previous.items():
-                signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, sigs)
 
 
 # -- preparation ----------------------------------------------------------------------------------

@@ -41,6 +41,7 @@ from typing import Any
 import json5
 
 from relay.config import ConfigError
+from relay.interrupts import interrupts_handled
 from relay.keys import check_name
 from relay.registry import PROCESSES
 
@@ -354,10 +355,5 @@ def main_launch(path: str, *, only: str | None, prefix: str, connect: tuple[str,
 
 def run_until_signalled(launcher: Launcher) -> int:
     """Run ``launcher``; Ctrl-C / SIGTERM stop every process it started."""
-    previous = {sig: signal.signal(sig, lambda *_: launcher.request_stop())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with interrupts_handled(launcher.request_stop):
         return launcher.run()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
