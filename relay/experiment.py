@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 import random
@@ -39,6 +40,24 @@ from relay.atomic import write_atomic
 
 DESTINATION_CYCLE = ("7", "5", "3", "7", "4", "8", "6")
 SUCCESS_RADIUS_PX = 5.0
+PATH_STEP_M = 0.02  # a record's true path keeps a point each this far from the last kept
+
+
+def thin_path(points: Sequence[Sequence[float]],
+              step_m: float = PATH_STEP_M) -> tuple[tuple[float, float], ...]:
+    """``points`` (x, y m) keeping the first, each next one at least ``step_m`` from the last
+    kept, and the last: a path's shape and length (to well under 1 %) in a few hundred
+    points per traversal instead of one per frame."""
+    kept: list[tuple[float, float]] = []
+    for p in points:
+        q = (round(float(p[0]), 4), round(float(p[1]), 4))
+        if not kept or math.dist(kept[-1], q) >= step_m:
+            kept.append(q)
+    if points:
+        last = (round(float(points[-1][0]), 4), round(float(points[-1][1]), 4))
+        if kept[-1] != last:
+            kept.append(last)
+    return tuple(kept)
 
 
 class ExperimentError(ValueError):
@@ -97,6 +116,11 @@ class TraversalRecord:
     replans: int = 0
     first_move_s: float = 0.0  # goal to the first moving command: premove_s plus waiting
     # for the next frame and its detection (wall s)
+    # The scorer's ground truth where it has one (the simulator): the robot's true floor
+    # path (x, y m) from the first move to the stop, thinned to PATH_STEP_M, and the length
+    # of the human's shortest path between the same destinations (m).
+    path: tuple[tuple[float, float], ...] = ()
+    human_path_m: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.traversal_s) and self.traversal_s >= 0):
@@ -104,6 +128,15 @@ class TraversalRecord:
                                   f"{self.traversal_s}")
         if self.collisions < 0 or self.premove_s < 0 or self.first_move_s < 0:
             raise ExperimentError("collisions, premove_s and first_move_s must be >= 0")
+        if not all(len(p) == 2 and all(map(math.isfinite, p)) for p in self.path):
+            raise ExperimentError("path must hold finite (x, y) points")
+
+    @property
+    def path_m(self) -> float | None:
+        """The length of the true path (m), if the scorer had one."""
+        if not self.path:
+            return None
+        return sum(math.dist(a, b) for a, b in itertools.pairwise(self.path))
 
     @property
     def label(self) -> str:
@@ -312,8 +345,8 @@ class ExperimentResult:
             "table_s": table, "run_totals_s": [self.run_total(run)
                                                for run in range(1, self.runs + 1)],
             "human_s": self.human_s, "summary": self.summary(),
-            "records": [asdict(r) for r in sorted(self.records,
-                                                  key=lambda r: (r.run, r.index))],
+            "records": [dict(asdict(r), path_m=r.path_m)
+                        for r in sorted(self.records, key=lambda r: (r.run, r.index))],
         }
         return json.dumps(body, indent=2)
 

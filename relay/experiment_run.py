@@ -57,6 +57,7 @@ from relay.experiment import (
     Leg,
     TraversalRecord,
     run_protocol,
+    thin_path,
 )
 from relay.interrupts import interrupts_handled
 
@@ -525,19 +526,23 @@ class BusRunner:
         first_move_s = (moves[0][0] - sent) if moves else 0.0
         premove_s = (driving[0] - sent) if driving else first_move_s
         reason = final.detail.split(":", 1)[0].strip() if final.state == "failed" else ""
+        true_path = w.path(first_ns, end_ns)
+        human_m = None
+        if leg.src.world is not None and leg.dst.world is not None:
+            robot_m, human_m, extra_s = self.human.path_gap(leg.src.world, leg.dst.world,
+                                                            true_path)
         record = TraversalRecord(leg.run, leg.index, leg.src.cam, dst.cam, final.state,
                                  max(0.0, (end_ns - first_ns) / 1e9), reason, error,
                                  collisions, max(0.0, premove_s), final.handovers,
-                                 first_move_s=max(0.0, first_move_s))
+                                 first_move_s=max(0.0, first_move_s),
+                                 path=thin_path(true_path), human_path_m=human_m)
         self.log(f"run {leg.run} {leg.label}: {final.state} {reason} "
                  f"{record.traversal_s:.1f} s, error "
                  f"{'-' if error is None else f'{error:.1f}'} px, {collisions} collision(s), "
                  f"{final.handovers} handover(s), pre-move {1e3 * record.premove_s:.0f} ms "
                  f"(first move {1e3 * record.first_move_s:.0f} ms)"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
-        if leg.src.world is not None and leg.dst.world is not None:
-            robot_m, human_m, extra_s = self.human.path_gap(leg.src.world, leg.dst.world,
-                                                            w.path(first_ns, end_ns))
+        if human_m is not None:
             self.log(f"    true path {robot_m:.2f} m vs the human's {human_m:.2f} m "
                      f"({extra_s:+.1f} s at top speed)")
         if final.state != "succeeded":

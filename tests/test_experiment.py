@@ -20,6 +20,7 @@ from relay.experiment import (
     TraversalRecord,
     protocol_legs,
     run_protocol,
+    thin_path,
 )
 from relay.human_baseline import BaselineError, FloorPlan, human_drive
 
@@ -141,6 +142,36 @@ def test_csv_and_json_are_written_and_read_back(tmp_path):
     assert body["summary"]["successes"] == 32
     assert body["summary"]["autonomy_by_time"] == pytest.approx(0.896, abs=5e-4)
     assert len(body["records"]) == 35 and body["human_s"] == PAPER_HUMAN
+
+
+def test_a_true_path_is_thinned_to_its_shape_and_length():
+    # 1 mm steps along an L (1 m, then 0.5 m), with the robot standing still at the corner
+    # and at the end: frames there repeat one position.
+    leg1 = [(i / 1000, 0.0) for i in range(1001)]
+    leg2 = [(1.0, i / 1000) for i in range(1, 501)]
+    points = leg1 + [(1.0, 0.0)] * 20 + leg2 + [(1.0, 0.5)] * 20
+    thin = thin_path(points)
+    assert thin[0] == (0.0, 0.0) and thin[-1] == (1.0, 0.5)
+    assert 70 <= len(thin) <= 80  # one point per 2 cm
+    assert all(math.dist(a, b) >= 0.02 - 1e-9 for a, b in itertools.pairwise(thin[:-1]))
+    length = sum(math.dist(a, b) for a, b in itertools.pairwise(thin))
+    assert length == pytest.approx(1.5, abs=1e-3)
+    assert thin_path([]) == () and thin_path([(2.0, 3.0)]) == ((2.0, 3.0),)
+
+
+def test_a_records_path_goes_into_the_json_with_its_length(tmp_path):
+    path = thin_path([(0.0, 0.0), (3.0, 0.0), (3.0, 4.0)])
+    rec = TraversalRecord(1, 0, "7", "5", "succeeded", 20.0, final_error_px=1.0, path=path,
+                          human_path_m=6.5)
+    assert rec.path_m == pytest.approx(7.0)
+    assert record(1, 0, 1.0).path_m is None  # no ground truth: no path
+    result = ExperimentResult(CYCLE, 1, [rec])
+    body = json.loads(result.to_json())
+    (out,) = body["records"]
+    assert out["path"] == [[0.0, 0.0], [3.0, 0.0], [3.0, 4.0]]
+    assert out["path_m"] == pytest.approx(7.0) and out["human_path_m"] == 6.5
+    with pytest.raises(ExperimentError, match="path"):
+        TraversalRecord(1, 0, "7", "5", "succeeded", 1.0, path=((0.0, math.nan),))
 
 
 class FakeRunner:

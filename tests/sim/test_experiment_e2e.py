@@ -106,6 +106,9 @@ def test_experiment_end_to_end_on_the_learned_system(installed, tmp_path):
     for rec in body["records"]:
         assert rec["state"] in ("succeeded", "failed", "aborted")
         assert rec["traversal_s"] >= 0 and rec["premove_s"] >= 0
+        # The scorer's truth: the robot's true path, against the human's shortest one.
+        assert rec["human_path_m"] > 0 and len(rec["path"]) >= 2
+        assert rec["path_m"] >= 0.9 * rec["human_path_m"] or rec["state"] != "succeeded"
     assert body["summary"]["successes"] >= 1, body["summary"]
     assert all(h > 0 for h in body["human_s"])
     # Every process the experiment started has exited.
