@@ -155,7 +155,7 @@ def test_a_true_path_is_thinned_to_its_shape_and_length():
     assert 70 <= len(thin) <= 80  # one point per 2 cm
     assert all(math.dist(a, b) >= 0.02 - 1e-9 for a, b in itertools.pairwise(thin[:-1]))
     length = sum(math.dist(a, b) for a, b in itertools.pairwise(thin))
-    assert length == pytest.approx(1.5, abs=1e-3)
+    assert 0.99 * 1.5 <= length <= 1.5  # the thinning cuts the corner by a few mm
     assert thin_path([]) == () and thin_path([(2.0, 3.0)]) == ((2.0, 3.0),)
 
 
@@ -165,9 +165,9 @@ def test_a_records_path_goes_into_the_json_with_its_length(tmp_path):
                           human_path_m=6.5)
     assert rec.path_m == pytest.approx(7.0)
     assert record(1, 0, 1.0).path_m is None  # no ground truth: no path
-    result = ExperimentResult(CYCLE, 1, [rec])
+    result = ExperimentResult(CYCLE, 1, [rec] + [record(1, i, 1.0) for i in range(1, 7)])
     body = json.loads(result.to_json())
-    (out,) = body["records"]
+    out = body["records"][0]
     assert out["path"] == [[0.0, 0.0], [3.0, 0.0], [3.0, 4.0]]
     assert out["path_m"] == pytest.approx(7.0) and out["human_path_m"] == 6.5
     with pytest.raises(ExperimentError, match="path"):
