@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/eval_relay.py [--scenario default] [--runs 1] [--seed 0]
         [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
         [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--graph FILE]
-        [--masks DIR | --centre-masks] [--target-masks DIR] [--breakdown]
+        [--masks DIR | --centre-masks] [--target-masks DIR] [--destinations F] [--breakdown]
 
 What it measures: the relay (operators/planner.py) and the in-camera controllers
 (operators/controller.py, one per camera) driving the simulated robot through the
@@ -21,6 +21,10 @@ them), to tell what the learned graph and masks cost from what the learned detec
 where the detected centre can be, the best a planning mask could be) with no margin, and
 ``--target-masks DIR`` draws the targets inside other masks than those planned on, so that
 two sets of masks are compared on the same targets.
+``--destinations F`` takes the targets of an experiment's result (its ``--json``, or the
+demo's ``demo.json``), so that the learned system's traversals are driven again with
+perfect detections: with ``--graph`` and ``--masks`` of the same experiment, what is left
+between the two is what the learned detections cost.
 Everything runs in this process in
 lockstep (the simulator's fast clock): frames of every camera each tick, commands acting
 50 ms after they are published, the same operators and messages as on the bus.
@@ -38,6 +42,8 @@ true path: its length and the human's (m), ``path`` = the extra length at top sp
 ``stopped`` = time spent with the robot standing or turning on the spot (below 0.02 m/s),
 and ``driving`` = the rest of the difference (slow-downs at turns, near obstacles and the
 goal, less the human's own turn and acceleration).
+With ``--breakdown`` the ``--json`` records carry the true path too, which
+``benchmarks/plot_paths.py`` draws on the floor plan.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import json
 import math
 import os
 import random
@@ -70,6 +77,7 @@ from relay.experiment import (
     Leg,
     TraversalRecord,
     run_protocol,
+    thin_path,
 )
 from relay.fakebus import OperatorHarness
 from relay.field import drivable_at
@@ -163,8 +171,10 @@ class SimRunner:
                  planner_overrides: dict | None = None,
                  controller_overrides: dict | None = None, breakdown: bool = False,
                  learned_masks: Path | None = None, centre_masks: bool = False,
-                 target_masks: Path | None = None) -> None:
+                 target_masks: Path | None = None,
+                 destinations: list[Destination] | None = None) -> None:
         self.world, self.points, self.log = world, points, log
+        self.fixed_destinations = destinations  # --destinations: an experiment's targets
         self.breakdown = breakdown
         self.lost = collections.Counter()  # --breakdown: s against the human, by cause
         #: per tick: (x m, y m, v m/s, w rad/s)
@@ -238,6 +248,13 @@ class SimRunner:
 
     # --- the protocol ------------------------------------------------------------------------
     def choose_destinations(self, cycle, rng: random.Random) -> list[Destination]:
+        if self.fixed_destinations is not None:
+            if [d.cam for d in self.fixed_destinations] != list(cycle):
+                raise SystemExit("eval_relay: error: --destinations: their cameras "
+                                 f"{[d.cam for d in self.fixed_destinations]} are not the "
+                                 f"cycle {list(cycle)} (pass the experiment's --cycle)")
+            self.destinations = list(self.fixed_destinations)
+            return self.destinations
         out = []
         for i, cam in enumerate(cycle):
             options = sorted(p for p in self.points if cam in p[3] and p[2] >= 0.45)
@@ -259,7 +276,13 @@ class SimRunner:
         return out
 
     def place_at(self, destination: Destination) -> None:
-        self.world.place_robot(*destination.world, 0.0)
+        """Set the robot down facing as the human row's driver arrives there from the
+        cycle's previous destination (as `relay experiment` does): the first traversal's
+        human time includes the turn from that heading, so the robot must make it too."""
+        before = self.destinations[destination.index - 1] if self.destinations else None
+        yaw = (self.human.arrival_heading(before.world, destination.world)
+               if before is not None and before.world is not None else 0.0)
+        self.world.place_robot(*destination.world, yaw)
         self.tick()  # the cameras see it there before the first goal
 
     def traverse(self, leg: Leg) -> TraversalRecord:
@@ -294,11 +317,14 @@ class SimRunner:
         truth = world.truth(dst.cam)
         error = math.dist(truth.center, (dst.u, dst.v)) if truth.visible else None
         start_ns = first_move_ns if first_move_ns is not None else final.start_ns
+        path = thin_path([(x, y) for x, y, _v, _w in self.moving_trace()])
         record = TraversalRecord(
             leg.run, leg.index, leg.src.cam, leg.dst.cam, final.state,
             max(0.0, (final.end_ns - start_ns) / 1e9), final.reason, error,
             len(world.collisions) - collisions0, premove_s, final.handovers,
-            final.replans)
+            final.replans, path=path, human_path_m=(
+                self.human.plan.shortest_path(leg.src.world, leg.dst.world)[0]
+                if path and leg.src.world and leg.dst.world else None))
         self.log(f"run {leg.run} {leg.label}: {final.state} {final.reason} "
                  f"{record.traversal_s:.1f} s, error {error if error is None else round(error, 1)}"
                  f" px, {record.collisions} collision(s), {final.handovers} handover(s) via "
@@ -308,12 +334,17 @@ class SimRunner:
             self.log(self.time_breakdown(leg, record.traversal_s))
         return record
 
+    def moving_trace(self) -> list[tuple[float, float, float, float]]:
+        """The traversal's trace (``--breakdown``) from the first tick the robot moved (or
+        turned) to the last."""
+        moving = [i for i, (_x, _y, v, w) in enumerate(self.trace)
+                  if abs(v) > 1e-3 or abs(w) > 1e-3]
+        return self.trace[moving[0]:moving[-1] + 1] if moving else []
+
     def time_breakdown(self, leg: Leg, robot_s: float) -> str:
         """Where the traversal's time went against the human's (see the module docstring):
         from the first tick the robot moved (or turned) to the last."""
-        moving = [i for i, (_x, _y, v, w) in enumerate(self.trace)
-                  if abs(v) > 1e-3 or abs(w) > 1e-3]
-        trace = self.trace[moving[0]:moving[-1] + 1] if moving else []
+        trace = self.moving_trace()
         period = 1.0 / self.world.camera(self.world.camera_ids[0]).fps
         stopped = period * sum(abs(v) < STOPPED_M_S for _x, _y, v, _w in trace)
         human_s = self.human_time_s(leg.src, leg.dst)
@@ -365,6 +396,10 @@ def main(argv=None) -> int:
     ap.add_argument("--target-masks", metavar="DIR", type=Path,
                     help="draw the targets inside these masks (<cam>.png) instead of those "
                          "planned on")
+    ap.add_argument("--destinations", metavar="FILE", type=Path,
+                    help="the targets of an experiment's result (relay experiment --json, "
+                         "or the demo's demo.json) instead of drawing them: the learned "
+                         "system's traversals again with perfect detections")
     ap.add_argument("--breakdown", action="store_true",
                     help="per traversal: path length against the human's, time stopped "
                          "(see above)")
@@ -386,6 +421,17 @@ def main(argv=None) -> int:
         print(f"eval_relay: error: cameras {sorted(unknown)} are not in {args.scenario}",
               file=sys.stderr)
         return 2
+    destinations = None
+    if args.destinations:
+        try:
+            body = json.loads(args.destinations.read_text())
+            destinations = [Destination(int(d["index"]), str(d["cam"]), float(d["u"]),
+                                        float(d["v"]), tuple(d["world"]))
+                            for d in body["destinations"]]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"eval_relay: error: --destinations {args.destinations}: {exc}",
+                  file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     points = scan(world)
     if args.graph:
@@ -412,7 +458,7 @@ def main(argv=None) -> int:
                                controller_overrides=controller_overrides,
                                breakdown=args.breakdown, learned_masks=args.masks,
                                centre_masks=args.centre_masks,
-                               target_masks=args.target_masks)
+                               target_masks=args.target_masks, destinations=destinations)
         except DrivableError as exc:
             print(f"eval_relay: error: masks: {exc}", file=sys.stderr)
             return 2

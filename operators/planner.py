@@ -72,6 +72,9 @@ class PlannerOperatorSettings:
     early_handover_px: float = setting(
         _RELAY.early_handover_px, "hand over already within this distance (px) when the next "
                                   "camera sees the robot ahead of the handover point (0 = off)")
+    early_in_overlap: bool = setting(
+        _RELAY.early_in_overlap, "within --early-handover-px, hand over as soon as the next "
+        "camera sees the whole robot in the edge's overlap, ahead of the point or not")
     aim_through_overlap: bool = setting(
         _RELAY.aim_through_overlap, "drive on through the overlap towards the next target "
                                     "(the edge's homography) and hand over once the next "
@@ -136,6 +139,7 @@ class PlannerOperatorSettings:
         return RelaySettings(
             mode=self.cost, handover_radius_px=self.handover_radius_px,
             early_handover_px=self.early_handover_px,
+            early_in_overlap=self.early_in_overlap,
             aim_through_overlap=self.aim_through_overlap, overlap_px=self.overlap_px,
             handover_exits=self.handover_exits, max_exits=self.max_exits,
             success_radius_px=self.success_radius_px,

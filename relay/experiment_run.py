@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -363,6 +364,18 @@ class Watch:
         with self.cond:
             return [(x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
 
+    def stopped_s(self, start_ns: int, end_ns: int, speed_m_s: float = 0.02) -> float:
+        """Time (s) between two stamps that the robot's true position moved slower than
+        ``speed_m_s``: standing, or turning on the spot."""
+        with self.cond:
+            poses = [(t, x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
+        out = 0.0
+        for (t0, x0, y0), (t1, x1, y1) in itertools.pairwise(poses):
+            dt = (t1 - t0) / 1e9
+            if dt > 0 and math.dist((x0, y0), (x1, y1)) < speed_m_s * dt:
+                out += dt
+        return out
+
     def outcome(self, goal_id: str) -> Any:
         for st in self.statuses:
             if st.goal_id == goal_id and st.state in END_STATES:
@@ -543,8 +556,10 @@ class BusRunner:
                  f"(first move {1e3 * record.first_move_s:.0f} ms)"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
         if human_m is not None:
+            stopped_s = w.stopped_s(first_ns, end_ns)
             self.log(f"    true path {robot_m:.2f} m vs the human's {human_m:.2f} m "
-                     f"({extra_s:+.1f} s at top speed)")
+                     f"({extra_s:+.1f} s at top speed); standing or turning on the spot "
+                     f"{stopped_s:.1f} s")
         if final.state != "succeeded":
             with w.cond:
                 trail = [st for st in w.statuses

@@ -380,6 +380,11 @@ class RelaySettings:
         100.0, "hand over already within this distance of the handover point (px) when the "
               "next camera sees the robot at least as close to its next target as the "
               "handover point is (0 = off)")
+    early_in_overlap: bool = setting(
+        True, "within early_handover_px of the point, hand over as soon as the next camera "
+              "sees the whole robot while it is in the edge's overlap, ahead of the point "
+              "or not (off: only once the next camera sees it at least as close to its next "
+              "target as the point is)")
     aim_through_overlap: bool = setting(
         False, "give a handover step's controller the next target as seen in its image (the "
               "edge's homography), so it drives on through the overlap towards it; the "
@@ -870,10 +875,13 @@ class Relay:
         at_point = near or (t.aimed and t.handover_wait_since is not None)
         by_point = self._target_by_point(t, edge)
         # The overlap test scans the edge's co-detections: only where it can matter.
-        overlap = ((t.aimed or by_point) and self._in_overlap(edge, here.center)
+        in_overlap = self.settings.early_in_overlap
+        overlap = ((t.aimed or by_point or in_overlap) and self._in_overlap(edge, here.center)
                    and self._wholly_seen(edge.dst))
-        early = (to_point <= self.settings.early_handover_px or (t.aimed and overlap)) and (
-            self._ahead_in_next(t, edge) or (by_point and overlap))
+        near_point = to_point <= self.settings.early_handover_px
+        early = (((near_point or (t.aimed and overlap))
+                 and (self._ahead_in_next(t, edge) or (by_point and overlap)))
+                 or (near_point and in_overlap and overlap))
         if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)

@@ -154,6 +154,25 @@ def test_traversal_time_counts_from_the_first_move_and_scores_on_truth(two_rooms
     assert (goal.cam, goal.u, goal.v) == (b, 300.0, 200.0)
 
 
+def test_the_watch_measures_the_true_path_and_the_time_on_the_spot():
+    """Truth at 10 Hz: 2 s at 0.3 m/s along x, 1 s turning on the spot, 1 s at 0.3 m/s
+    along y. The path is 0.9 m, 1 s of it on the spot; stamps outside are not counted."""
+    watch = Watch()
+    x = y = 0.0
+    for i in range(41):
+        if 0 < i <= 20:
+            x += 0.03
+        elif i > 30:
+            y += 0.03
+        watch.on_truth(SimTruth(R, i * 100_000_000, (x, y, 0.0), (0.0, 0.0)))
+    path = watch.path(0, 4_000_000_000)
+    assert len(path) == 41 and path[-1] == pytest.approx((0.6, 0.3))
+    assert sum(math.dist(a, b) for a, b in itertools.pairwise(path)) == pytest.approx(0.9)
+    assert watch.stopped_s(0, 4_000_000_000) == pytest.approx(1.0)
+    assert watch.stopped_s(0, 2_000_000_000) == 0.0
+    assert watch.stopped_s(2_500_000_000, 4_000_000_000) == pytest.approx(0.5)
+
+
 def test_collisions_misses_and_failure_reasons_are_failures(two_rooms):
     a, b, c = two_rooms.camera_ids[:3]
     runner, sim, _w = make_runner(two_rooms, {

@@ -628,11 +628,35 @@ def test_onto_the_last_step_the_overlap_hands_over_even_when_not_ahead():
     assert statuses(out) == [("handover", "5", 1)]
 
 
-def test_a_target_away_from_the_point_still_needs_the_robot_ahead():
-    """Target (40, 40) in camera 5, 57 px from the edge's point: a whole sighting in the
-    overlap is not enough (camera 5 may see the robot through a doorway there, with its
-    own way round to the target); the robot must be ahead of the point."""
+def test_in_the_overlap_near_the_point_the_next_camera_takes_over_ahead_or_not():
+    """Target (40, 40) in camera 5, 57 px from the edge's point. Within early_handover_px
+    (40) of the point in camera 7, a whole sighting by camera 5 while the robot is in the
+    overlap hands over even though camera 5 sees it farther from the target (85 px) than
+    the point is: its own field takes the robot on from there, and the robot cuts the
+    corner the point would make instead of driving to it and turning."""
     h = make(early_handover_px=40)
+    h.send(K.graph_update(), GraphUpdate(aimed_graph()))
+    see(h, 1.0, c7=(50.0, 50.0))
+    h.send(K.traverse(R), Goal(R, "5", 40.0, 40.0, goal_id="g1", stamp_ns=int(S)))
+    ack(h, 1.0)
+    # (Each camera 7 detection is judged with camera 5's latest sighting, sent after it.)
+    # Within 40 px of the point and in the overlap, but cut by camera 5's border: no.
+    assert of(sight(h, 1.5, (70.0, 50.0), whole("5", 1.5, (4.0, 100.0))), Goal) == []
+    # Within 40 px, whole, but outside the overlap (25 px from every co-detection): no.
+    assert of(sight(h, 1.7, (80.0, 75.0), whole("5", 1.7, (100.0, 100.0))), Goal) == []
+    # In the overlap but 60 px from the point in 7 (beyond 40): no.
+    assert of(sight(h, 1.9, (40.0, 50.0), whole("5", 1.9, (100.0, 100.0))), Goal) == []
+    out = sight(h, 2.0, (70.0, 50.0), whole("5", 2.0, (100.0, 100.0)))
+    [goal] = of(out, Goal)
+    assert (goal.cam, goal.u, goal.v) == ("5", 40.0, 40.0)
+    assert statuses(out) == [("handover", "5", 1)]
+
+
+def test_without_early_in_overlap_a_target_away_from_the_point_needs_the_robot_ahead():
+    """The same with --no-early-in-overlap: a whole sighting in the overlap is not enough
+    (camera 5 might see the robot through a doorway there, with its own way round to the
+    target); camera 5 must see it ahead of the point."""
+    h = make(early_handover_px=40, early_in_overlap=False)
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
     h.send(K.traverse(R), Goal(R, "5", 40.0, 40.0, goal_id="g1", stamp_ns=int(S)))
