@@ -279,9 +279,7 @@ class SimRunner:
         """Set the robot down facing as the human row's driver arrives there from the
         cycle's previous destination (as `relay experiment` does): the first traversal's
         human time includes the turn from that heading, so the robot must make it too."""
-        before = self.destinations[destination.index - 1] if self.destinations else None
-        yaw = (self.human.arrival_heading(before.world, destination.world)
-               if before is not None and before.world is not None else 0.0)
+        yaw = self.human.start_heading(self.destinations, destination.index)
         self.world.place_robot(*destination.world, yaw)
         self.tick()  # the cameras see it there before the first goal
 

@@ -492,9 +492,7 @@ class BusRunner:
         arrives there from the cycle's previous destination: the first traversal then
         starts as the human row's does, as every later one does."""
         assert destination.world is not None
-        before = self.destinations[destination.index - 1] if self.destinations else None
-        yaw = (self.human.arrival_heading(before.world, destination.world)
-               if before is not None and before.world is not None else 0.0)
+        yaw = self.human.start_heading(self.destinations, destination.index)
         place(self.bus, self.keys, self.watch, self.robot, *destination.world, yaw)
 
     def traverse(self, leg: Leg) -> TraversalRecord:

@@ -344,6 +344,17 @@ class HumanBaseline:
                                    self.robot).time_s)
         return out
 
+    def start_heading(self, destinations: Sequence, index: int) -> float:
+        """The heading (rad) to set the robot down with at ``destinations[index]``: as the
+        driver arrives there from the cycle's previous destination (0 without one), so that
+        the first traversal starts as the human row's does."""
+        if not destinations:
+            return 0.0
+        before, here = destinations[index - 1].world, destinations[index].world
+        if before is None or here is None or len(destinations) < 2:
+            return 0.0
+        return self.arrival_heading(before, here)
+
     def arrival_heading(self, start: Point, goal: Point) -> float:
         """The heading (rad) the driver arrives at ``goal`` with from ``start``: that of the
         shortest path's last leg. The experiment sets the robot down at its first

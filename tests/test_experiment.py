@@ -313,6 +313,14 @@ def test_the_human_row_for_destinations_of_a_scenario():
     # back the way it came costs a half turn on the spot.
     there, back = baseline.cycle_times([src, dst])
     assert there == pytest.approx(back)
+    # The robot is set down at the first destination facing as the driver arrives there
+    # from the last one (here from b: the straight way, pointing from b to a).
+    heading = baseline.start_heading([src, dst], 0)
+    assert heading == pytest.approx(math.atan2(a[1] - b[1], a[0] - b[0]))
+    assert baseline.start_heading([src, dst], 1) == pytest.approx(
+        math.atan2(b[1] - a[1], b[0] - a[0]))
+    assert baseline.start_heading([src], 0) == 0.0  # no previous destination
+    assert baseline.start_heading([Destination(0, "A", 1.0, 2.0), dst], 1) == 0.0
     assert there == pytest.approx(drive.time_s + math.pi / limits.max_angular)
 
 
