@@ -381,7 +381,7 @@ class RelaySettings:
               "next camera sees the robot at least as close to its next target as the "
               "handover point is (0 = off)")
     early_in_overlap: bool = setting(
-        True, "within early_handover_px of the point, hand over as soon as the next camera "
+        False, "within early_handover_px of the point, hand over as soon as the next camera "
               "sees the whole robot while it is in the edge's overlap, ahead of the point "
               "or not (off: only once the next camera sees it at least as close to its next "
               "target as the point is)")

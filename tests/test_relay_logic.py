@@ -633,8 +633,8 @@ def test_in_the_overlap_near_the_point_the_next_camera_takes_over_ahead_or_not()
     (40) of the point in camera 7, a whole sighting by camera 5 while the robot is in the
     overlap hands over even though camera 5 sees it farther from the target (85 px) than
     the point is: its own field takes the robot on from there, and the robot cuts the
-    corner the point would make instead of driving to it and turning."""
-    h = make(early_handover_px=40)
+    corner the point would make instead of driving to it and turning (early_in_overlap)."""
+    h = make(early_handover_px=40, early_in_overlap=True)
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
     h.send(K.traverse(R), Goal(R, "5", 40.0, 40.0, goal_id="g1", stamp_ns=int(S)))
@@ -653,10 +653,10 @@ def test_in_the_overlap_near_the_point_the_next_camera_takes_over_ahead_or_not()
 
 
 def test_without_early_in_overlap_a_target_away_from_the_point_needs_the_robot_ahead():
-    """The same with --no-early-in-overlap: a whole sighting in the overlap is not enough
-    (camera 5 might see the robot through a doorway there, with its own way round to the
-    target); camera 5 must see it ahead of the point."""
-    h = make(early_handover_px=40, early_in_overlap=False)
+    """The same without early_in_overlap (the default): a whole sighting in the overlap is
+    not enough (camera 5 might see the robot through a doorway there, with its own way
+    round to the target); camera 5 must see it ahead of the point."""
+    h = make(early_handover_px=40)
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
     see(h, 1.0, c7=(50.0, 50.0))
     h.send(K.traverse(R), Goal(R, "5", 40.0, 40.0, goal_id="g1", stamp_ns=int(S)))
