@@ -32,7 +32,8 @@ handover point is (cutting the corner the point would make) or, onto the last st
 the target within twice ``handover_radius_px`` of the point, sees the whole robot while it
 is in the overlap the edge was learned from (``overlap_px`` of one of its co-detections in
 ``c``): the last camera drives straight to the target from there instead of the robot
-passing the target at cruise speed on the way to the point and turning back.
+passing the target at cruise speed on the way to the point and turning back. With
+``early_in_overlap`` (opt-in) that whole sighting in the overlap is enough on every step.
 Where the edge has a
 homography (``aim_through_overlap``), the step's Goal also carries ``aim``, the next target
 as seen in ``c``'s image: ``c``'s controller drives on past the point towards it, and
@@ -875,13 +876,13 @@ class Relay:
         at_point = near or (t.aimed and t.handover_wait_since is not None)
         by_point = self._target_by_point(t, edge)
         # The overlap test scans the edge's co-detections: only where it can matter.
-        in_overlap = self.settings.early_in_overlap
-        overlap = ((t.aimed or by_point or in_overlap) and self._in_overlap(edge, here.center)
-                   and self._wholly_seen(edge.dst))
+        anywhere_in_overlap = self.settings.early_in_overlap  # not only onto the last step
+        overlap = ((t.aimed or by_point or anywhere_in_overlap)
+                   and self._in_overlap(edge, here.center) and self._wholly_seen(edge.dst))
         near_point = to_point <= self.settings.early_handover_px
         early = (((near_point or (t.aimed and overlap))
                  and (self._ahead_in_next(t, edge) or (by_point and overlap)))
-                 or (near_point and in_overlap and overlap))
+                 or (near_point and anywhere_in_overlap and overlap))
         if (at_point or early) and self._can_take_over(edge):
             self.times.observe_edge(edge.src, edge.dst,
                                     (self.now_ns - t.step_start_ns) / NS)
