@@ -315,21 +315,22 @@ class SimRunner:
         truth = world.truth(dst.cam)
         error = math.dist(truth.center, (dst.u, dst.v)) if truth.visible else None
         start_ns = first_move_ns if first_move_ns is not None else final.start_ns
-        path = thin_path([(x, y) for x, y, _v, _w in self.moving_trace()])
+        trace = self.moving_trace()  # empty without --breakdown
+        gap = (self.human.path_gap(leg.src.world, leg.dst.world, trace)
+               if trace and leg.src.world and leg.dst.world else None)
         record = TraversalRecord(
             leg.run, leg.index, leg.src.cam, leg.dst.cam, final.state,
             max(0.0, (final.end_ns - start_ns) / 1e9), final.reason, error,
             len(world.collisions) - collisions0, premove_s, final.handovers,
-            final.replans, path=path, human_path_m=(
-                self.human.plan.shortest_path(leg.src.world, leg.dst.world)[0]
-                if path and leg.src.world and leg.dst.world else None))
+            final.replans, path=thin_path([(x, y) for x, y, _v, _w in trace]),
+            human_path_m=gap[1] if gap else None)
         self.log(f"run {leg.run} {leg.label}: {final.state} {final.reason} "
                  f"{record.traversal_s:.1f} s, error {error if error is None else round(error, 1)}"
                  f" px, {record.collisions} collision(s), {final.handovers} handover(s) via "
                  f"{'>'.join(final.cameras)}, pre-move {1e3 * record.premove_s:.0f} ms"
                  + (f" ({final.detail})" if final.state != "succeeded" else ""))
         if self.breakdown:
-            self.log(self.time_breakdown(leg, record.traversal_s))
+            self.log(self.time_breakdown(leg, record.traversal_s, trace, gap))
         return record
 
     def moving_trace(self) -> list[tuple[float, float, float, float]]:
@@ -339,15 +340,15 @@ class SimRunner:
                   if abs(v) > 1e-3 or abs(w) > 1e-3]
         return self.trace[moving[0]:moving[-1] + 1] if moving else []
 
-    def time_breakdown(self, leg: Leg, robot_s: float) -> str:
-        """Where the traversal's time went against the human's (see the module docstring):
-        from the first tick the robot moved (or turned) to the last."""
-        trace = self.moving_trace()
+    def time_breakdown(self, leg: Leg, robot_s: float, trace, gap) -> str:
+        """Where the traversal's time went against the human's (see the module docstring),
+        from its moving trace and ``HumanBaseline.path_gap`` of it."""
         period = 1.0 / self.world.camera(self.world.camera_ids[0]).fps
         stopped = period * sum(abs(v) < STOPPED_M_S for _x, _y, v, _w in trace)
         human_s = self.human_time_s(leg.src, leg.dst)
         assert leg.src.world is not None and leg.dst.world is not None
-        length, human_m, path = self.human.path_gap(leg.src.world, leg.dst.world, trace)
+        length, human_m, path = gap or self.human.path_gap(leg.src.world, leg.dst.world,
+                                                           trace)
         self.lost.update({"path": path, "driving": robot_s - human_s - path,
                           "all": robot_s - human_s})
         return (f"    {leg.label}: {robot_s:.1f} s vs human {human_s:.1f} s; "

@@ -48,15 +48,13 @@ def thin_path(points: Sequence[Sequence[float]],
     """``points`` (x, y m) keeping the first, each next one at least ``step_m`` from the last
     kept, and the last: a path's shape and length (to well under 1 %) in a few hundred
     points per traversal instead of one per frame."""
+    rounded = [(round(float(p[0]), 4), round(float(p[1]), 4)) for p in points]
     kept: list[tuple[float, float]] = []
-    for p in points:
-        q = (round(float(p[0]), 4), round(float(p[1]), 4))
+    for q in rounded:
         if not kept or math.dist(kept[-1], q) >= step_m:
             kept.append(q)
-    if points:
-        last = (round(float(points[-1][0]), 4), round(float(points[-1][1]), 4))
-        if kept[-1] != last:
-            kept.append(last)
+    if rounded and kept[-1] != rounded[-1]:
+        kept.append(rounded[-1])
     return tuple(kept)
 
 

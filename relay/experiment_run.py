@@ -359,18 +359,19 @@ class Watch:
         with self.cond:
             return self.cond.wait_for(predicate, timeout_s)
 
+    def _poses(self, start_ns: int, end_ns: int) -> list[tuple[int, float, float]]:
+        with self.cond:
+            return [p for p in self.poses if start_ns <= p[0] <= end_ns]
+
     def path(self, start_ns: int, end_ns: int) -> list[tuple[float, float]]:
         """The robot's true positions (x, y m) between two stamps."""
-        with self.cond:
-            return [(x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
+        return [(x, y) for _t, x, y in self._poses(start_ns, end_ns)]
 
     def stopped_s(self, start_ns: int, end_ns: int, speed_m_s: float = 0.02) -> float:
         """Time (s) between two stamps that the robot's true position moved slower than
         ``speed_m_s``: standing, or turning on the spot."""
-        with self.cond:
-            poses = [(t, x, y) for t, x, y in self.poses if start_ns <= t <= end_ns]
         out = 0.0
-        for (t0, x0, y0), (t1, x1, y1) in itertools.pairwise(poses):
+        for (t0, x0, y0), (t1, x1, y1) in itertools.pairwise(self._poses(start_ns, end_ns)):
             dt = (t1 - t0) / 1e9
             if dt > 0 and math.dist((x0, y0), (x1, y1)) < speed_m_s * dt:
                 out += dt

@@ -348,10 +348,10 @@ class HumanBaseline:
         """The heading (rad) to set the robot down with at ``destinations[index]``: as the
         driver arrives there from the cycle's previous destination (0 without one), so that
         the first traversal starts as the human row's does."""
-        if not destinations:
+        if len(destinations) < 2:
             return 0.0
         before, here = destinations[index - 1].world, destinations[index].world
-        if before is None or here is None or len(destinations) < 2:
+        if before is None or here is None:
             return 0.0
         return self.arrival_heading(before, here)
 
