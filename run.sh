@@ -28,9 +28,12 @@ stamp="$venv/.robot-relay-installed"
 wanted="$(cat pyproject.toml run.sh | sha256sum | cut -d' ' -f1) $torch_spec"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$wanted" ]; then
   echo "run.sh: installing Robot-Relay and its dependencies into $venv" >&2
-  "$venv/bin/python" -m pip install --quiet --upgrade pip
-  "$venv/bin/python" -m pip install --quiet "$torch_spec"
-  "$venv/bin/python" -m pip install --quiet -e ".[dev]"
+  # --no-compile: byte-compiling all of torch took 17 s of the 25 s its install took; Python
+  # compiles the modules a program imports when it first imports them (3 s once for torch).
+  pip=("$venv/bin/python" -m pip install --quiet --no-compile)
+  "${pip[@]}" --upgrade pip
+  "${pip[@]}" "$torch_spec"
+  "${pip[@]}" -e ".[dev]"
   echo "$wanted" > "$stamp"
 fi
 

@@ -38,13 +38,15 @@ from relay.detector.train import TrainSettings, orient_data, train_orientation_s
 
 
 def overrides(items: list[str]) -> dict[str, float]:
-    names = {f.name: f.type for f in dataclasses.fields(TrainSettings)}
+    """NAME=VALUE items as TrainSettings overrides, each of its field's type."""
+    names = {f.name for f in dataclasses.fields(TrainSettings)}
+    defaults = TrainSettings()
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in names:
-            raise SystemExit(f"--b: expected NAME=VALUE with a TrainSettings name, got {item!r}")
-        out[key] = float(value)
+            raise SystemExit(f"expected NAME=VALUE with a TrainSettings name, got {item!r}")
+        out[key] = type(getattr(defaults, key))(float(value))
     return out
 
 
@@ -55,14 +57,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="default")
     ap.add_argument("--b", nargs="+", required=True, metavar="NAME=VALUE",
                     help="TrainSettings overrides of variant B")
+    ap.add_argument("--base", nargs="+", default=[], metavar="NAME=VALUE",
+                    help="TrainSettings overrides of both variants (e.g. the demo's budget: "
+                         "orientation_steps=1200 max_seconds=600)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (both variants)")
     ap.add_argument("--eval-seeds", type=int, nargs="+", default=[7, 11])
     ap.add_argument("--n-eval", type=int, default=400)
+    ap.add_argument("--only-b", action="store_true",
+                    help="train and score variant B alone (A already measured, same seeds)")
     a = ap.parse_args(argv)
     path = Path(a.scenario)
     sc = load_scenario(path if path.exists() else SCENARIO_DIR / f"{a.scenario}.json5")
-    base = TrainSettings(seed=a.seed)
+    base = dataclasses.replace(TrainSettings(seed=a.seed), **overrides(a.base))
     variants = {"A": base, "B": dataclasses.replace(base, **overrides(a.b))}
+    if a.only_b:
+        del variants["A"]
     print(f"B: {a.b}")
     print(f"{'cam':>4} {'var':>3} {'seed':>4} {'h_med':>6} {'h_p95':>6} {'t_med':>6} "
           f"{'t_p95':>6} {'val':>6} {'steps':>5}")

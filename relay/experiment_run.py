@@ -316,6 +316,17 @@ def graph_complete(graph: Any, cycle: Sequence[str]) -> list[str]:
     return missing
 
 
+def next_walk_camera(cameras: Sequence[str], graph: Any, walks: dict[str, int]) -> str:
+    """The camera the graph's next random walk drives in: one without handover edges while
+    there is one, else any (routes still missing); among those the one walked least so far
+    (``walks``: walks per camera), the first in ``cameras`` on a tie. Chosen again after
+    every walk: a walk gives edges to both cameras of its co-detections, so a camera next
+    in a fixed order often has its edges already, and walking it adds nothing."""
+    linked = {e.src for e in graph.edges} if graph is not None else set()
+    pool = [c for c in cameras if c not in linked] or list(cameras)
+    return min(pool, key=lambda c: (walks.get(c, 0), cameras.index(c)))
+
+
 # -- the bus side ---------------------------------------------------------------------------------
 
 class Watch:
@@ -791,49 +802,43 @@ class Experiment:
             ck = load_checkpoint(s.dir / "models" / f"{cam}.pt")
             detectors[cam] = (Detector(ck.model, cam), (ck.config.frame_w, ck.config.frame_h))
         rounds = 0
+        walks: dict[str, int] = {}
         missing = ["nothing learned yet"]
+        graph = self._query_graph(bus, keys)
         while missing and time.perf_counter() < deadline:
-            graph = self._query_graph(bus, keys)
-            without = ({n for n in graph.nodes} - {e.src for e in graph.edges}
-                       if graph is not None else set(self.cameras))
-            # Cameras without edges first; then all of them again (routes still missing).
-            order = [c for c in self.cameras if c in without] or list(self.cameras)
-            for cam in order:
-                if time.perf_counter() >= deadline:
-                    break
-                stack.check()
-                rounds += 1
-                linked = ({e.dst for e in graph.edges if e.src == cam} if graph is not None
-                          else set())
-                others = [c for c in self.cameras if c != cam and c not in linked]
-                starts = (shared_points(self.world, cam, others or
-                                        [c for c in self.cameras if c != cam])
-                          or floor_points(self.world, cam))
-                if not starts:
-                    raise RunError(f"camera {cam} sees no free floor point to walk from")
-                x, y = rng.choice(starts)
-                place(bus, keys, watch, ROBOT, x, y, rng.uniform(-math.pi, math.pi))
-                detector, size = detectors[cam]
-                boundary = walk_boundary(s.dir / "masks" / f"{cam}.png", None, size,
-                                         base.boundary_margin_px)
-                # Announced as driving: the fast clock then waits for the walk's commands.
-                self._status(bus, keys, watch, "driving", cam, encode, Status)
-                try:
-                    walk = network_walk(
-                        bus, keys, cam, ROBOT, s.dir / "graph" / "walks" / f"{rounds:03d}",
-                        detector, boundary, dataclasses.replace(
-                            base, walk_frames=s.walk_frames, seed=s.seed + rounds),
-                        30.0, ProgressBar(), self.say)
-                finally:
-                    self._status(bus, keys, watch, "idle", "", encode, Status)
-                graph = self._fresh_graph(bus, keys)
-                missing = graph_complete(graph, self.cycle) if graph else ["no graph"]
-                self.say(f"graph: walk {rounds} in camera {cam} (robot seen in "
-                         f"{walk['walk_seen_share']:.0%}): {len(graph.edges) if graph else 0} "
-                         f"edges" + (f"; missing: {', '.join(missing[:4])}" if missing else
-                                     "; complete"))
-                if not missing:
-                    break
+            stack.check()
+            cam = next_walk_camera(self.cameras, graph, walks)
+            walks[cam] = walks.get(cam, 0) + 1
+            rounds += 1
+            linked = ({e.dst for e in graph.edges if e.src == cam} if graph is not None
+                      else set())
+            others = [c for c in self.cameras if c != cam and c not in linked]
+            starts = (shared_points(self.world, cam, others or
+                                    [c for c in self.cameras if c != cam])
+                      or floor_points(self.world, cam))
+            if not starts:
+                raise RunError(f"camera {cam} sees no free floor point to walk from")
+            x, y = rng.choice(starts)
+            place(bus, keys, watch, ROBOT, x, y, rng.uniform(-math.pi, math.pi))
+            detector, size = detectors[cam]
+            boundary = walk_boundary(s.dir / "masks" / f"{cam}.png", None, size,
+                                     base.boundary_margin_px)
+            # Announced as driving: the fast clock then waits for the walk's commands.
+            self._status(bus, keys, watch, "driving", cam, encode, Status)
+            try:
+                walk = network_walk(
+                    bus, keys, cam, ROBOT, s.dir / "graph" / "walks" / f"{rounds:03d}",
+                    detector, boundary, dataclasses.replace(
+                        base, walk_frames=s.walk_frames, seed=s.seed + rounds),
+                    30.0, ProgressBar(), self.say)
+            finally:
+                self._status(bus, keys, watch, "idle", "", encode, Status)
+            graph = self._fresh_graph(bus, keys)
+            missing = graph_complete(graph, self.cycle) if graph else ["no graph"]
+            self.say(f"graph: walk {rounds} in camera {cam} (robot seen in "
+                     f"{walk['walk_seen_share']:.0%}): {len(graph.edges) if graph else 0} "
+                     f"edges" + (f"; missing: {', '.join(missing[:4])}" if missing else
+                                 "; complete"))
         if missing:
             raise RunError(f"the graph is incomplete after {s.graph_wall_s:g} s of walks "
                            f"({', '.join(missing[:4])}); raise --graph-wall-s or improve the "

@@ -31,6 +31,7 @@ from relay.experiment_run import (
     build_parser,
     default_cycle,
     graph_complete,
+    next_walk_camera,
     join_pass_through,
     make_masks,
 )
@@ -251,6 +252,27 @@ def test_graph_completeness():
     assert "no route 1->3" in graph_complete(g, ("1", "3"))
     full = CameraGraph(("1", "2", "3"), (edge("1", "2"), edge("2", "3"), edge("3", "1")))
     assert graph_complete(full, ("1", "2", "3")) == []
+
+
+def test_the_next_graph_walk_is_in_a_camera_still_without_edges_walked_least():
+    def edge(a, b):
+        return HandoverEdge(a, b, (1.0, 1.0), (2.0, 2.0), 20)
+
+    cams = ("1", "2", "3", "4")
+    assert next_walk_camera(cams, None, {}) == "1"  # no graph yet: the first camera
+    # A walk in camera 1 linked 1 and 2 both ways: 2 needs no walk of its own.
+    linked = CameraGraph(cams, (edge("1", "2"), edge("2", "1")))
+    assert next_walk_camera(cams, linked, {"1": 1}) == "3"
+    # Camera 3 walked without getting edges: it and 4 still have none, 4 walked less.
+    assert next_walk_camera(cams, linked, {"1": 1, "3": 1}) == "4"
+    assert next_walk_camera(cams, linked, {"1": 1, "3": 1, "4": 1}) == "3"
+    # A camera that alone still lacks edges is walked again, however often it was.
+    most = CameraGraph(cams, (edge("1", "2"), edge("2", "3"), edge("3", "1"), edge("3", "2")))
+    assert next_walk_camera(cams, most, {"1": 1, "4": 5}) == "4"
+    # Every camera has edges but routes are missing: every camera in turn, least walked.
+    full = CameraGraph(cams, (*most.edges, edge("4", "3")))
+    assert next_walk_camera(cams, full, {"1": 1, "2": 1, "3": 2, "4": 5}) == "1"
+    assert next_walk_camera(cams, full, {"1": 2, "2": 1, "3": 2, "4": 5}) == "2"
 
 
 def test_default_cycle():
