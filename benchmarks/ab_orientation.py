@@ -11,9 +11,13 @@ once with the default TrainSettings (A) and once with the overrides (B), same se
 CPU budget, position networks untouched; both are scored by eval_detector's evaluation
 on the same held-out trajectories (per-frame heading h_, tracked t_; val: the training's
 best held-out score, median + 0.2 p95 deg on walk runs; steps: training steps done).
-Training is not bit-reproducible (its budget is CPU time, and torch's float sums depend
-on the thread count), so a difference of a degree or two is noise; rerun with another
---seed to see its size: the seed alone moves a camera's heading p95 by several degrees.
+With the default TrainSettings the CPU-time budget (``max_seconds``) binds, and training
+is then not bit-reproducible; ``--base NAME=VALUE ...`` changes both variants, and
+``--base orientation_steps=1200 max_seconds=600`` trains as ``relay demo`` does, bounded by
+steps, which at the install's seed reproduces its estimator exactly (on one thread, as the
+demo's two-at-a-time installs on two cores). Even so a difference of a degree or two is
+noise: rerun with another --seed to see its size, the seed alone moves a camera's heading
+p95 by several degrees. ``--only-b`` trains variant B alone when A is already measured.
 """
 
 from __future__ import annotations

@@ -31,9 +31,9 @@ from relay.experiment_run import (
     build_parser,
     default_cycle,
     graph_complete,
-    next_walk_camera,
     join_pass_through,
     make_masks,
+    next_walk_camera,
 )
 from relay.fakebus import FakeBus
 from relay.human_baseline import HumanBaseline
