@@ -22,10 +22,11 @@ Relay rules. The robot's camera is one whose latest detection is seen and fresh 
 but a sighting scoring below ``weak_sighting_ratio`` of the best one is ignored (a false
 detection elsewhere must not pull the route away from the robot), and so is a camera whose
 controller reported ``stuck`` (commands that did not move the detection) while another
-camera sees the robot. Steps before the last are given as waypoints (``Goal.through``): the
-controller keeps its speed through a handover point. Control passes from camera ``c`` to
-the next camera ``n`` when the robot's detected centre in ``c`` is within
-``handover_radius_px`` of the handover point and ``n`` sees the robot (scoring at least
+camera sees the robot, or whose image border cuts the robot (box within ``border_px`` of the
+edge) while another camera sees it whole. Steps before the last are given as waypoints
+(``Goal.through``): the controller keeps its speed through a handover point. Control
+passes from camera ``c`` to the next camera ``n`` when the robot's detected centre in ``c``
+is within ``handover_radius_px`` of the handover point and ``n`` sees the robot (scoring at least
 ``weak_sighting_ratio`` of ``c``'s score), or already within
 ``early_handover_px`` when ``n`` sees the robot at least as close to its next target as the
 handover point is (cutting the corner the point would make) or, onto the last step with
@@ -698,8 +699,11 @@ class Relay:
     def _start_cameras(self, t: _Traversal, off: frozenset[str]) -> list[str]:
         """Cameras to plan from: available ones that see the robot now, without the weak
         sightings when a strong one exists (a false detection elsewhere, often just above
-        the detector's threshold, must not pull the route away from the robot), and without
-        cameras whose controller made no progress, unless nothing else sees it."""
+        the detector's threshold, must not pull the route away from the robot), without
+        cameras whose controller made no progress, unless nothing else sees it, and without
+        those whose image border cuts the robot while another sees it whole: half a robot
+        at the edge of a view gives a poor centre and heading to steer by (a traversal
+        started there drove into a wall beside the view's edge)."""
         assert self.network is not None
         seeing = [c for c in sorted(self.network.nodes) if c not in off and self.sees(c)]
         trusted = [c for c in seeing if c not in t.distrusted] or seeing
@@ -707,7 +711,8 @@ class Relay:
             return []
         best = max(self.latest[c].score for c in trusted)
         floor = self.settings.weak_sighting_ratio * best
-        return [c for c in trusted if self.latest[c].score >= floor]
+        strong = [c for c in trusted if self.latest[c].score >= floor]
+        return [c for c in strong if self.latest[c].whole] or strong
 
     def _unavailable_why(self, t: _Traversal) -> str:
         """``"; unavailable: 8 (silent), ..."`` for a no-path detail ("" when none is)."""

@@ -462,6 +462,33 @@ def test_a_weak_sighting_elsewhere_does_not_pull_the_route_away():
     assert plan2.cameras == ("5", "4")
 
 
+def framed(cam, t, box):
+    """A detection with its frame's size (640x480), so the planner can tell whether the
+    image border cuts the box."""
+    x0, y0, x1, y1 = box
+    return Detection(cam=cam, seq=int(t * 10), stamp_ns=int(t * S), seen=True, bbox=box,
+                     center=((x0 + x1) / 2, (y0 + y1) / 2), heading=0.0, score=0.9,
+                     width=640, height=480)
+
+
+@pytest.mark.parametrize("box5, only5, route", [
+    ((300.0, 0.0, 340.0, 30.0), False, ("7", "5", "4")),   # 5's top edge cuts it: from 7
+    ((300.0, 10.0, 340.0, 50.0), False, ("5", "4")),       # 5 sees it whole: fewest handovers
+    ((300.0, 0.0, 340.0, 30.0), True, ("5", "4")),         # only 5 sees it: cut or not
+])
+def test_a_camera_whose_border_cuts_the_robot_is_not_planned_from_while_another_sees_it_whole(
+        box5, only5, route):
+    h = make()
+    h.send(K.graph_update(), GraphUpdate(graph()))
+    for cam in ("4", "8"):
+        h.send(K.detection(cam), det(cam, 1.0))
+    h.send(K.detection("7"), framed("7", 1.0, (100.0, 200.0, 140.0, 240.0)) if not only5
+           else det("7", 1.0))
+    h.send(K.detection("5"), framed("5", 1.0, box5))
+    [plan] = of(h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=S)), Plan)
+    assert plan.cameras == route
+
+
 def test_a_stuck_camera_is_not_planned_from_while_another_sees_the_robot():
     h = make()
     start(h)  # 7 -> 5 -> 4, driven by 7
