@@ -453,6 +453,32 @@ def shared_points(world: Any, cam: str, others: Sequence[str]) -> list[tuple[flo
     return [p for p in floor_points(world, cam) if (round(p[0], 2), round(p[1], 2)) in shared]
 
 
+def on_learned_floor(world: Any, cam: str, points: Sequence[tuple[float, float]],
+                     mask: np.ndarray, clearance_px: float) -> list[tuple[float, float]]:
+    """Those of ``points`` (floor, m) where ``cam`` sees the robot's centre at least
+    ``clearance_px`` inside its learned drivable ``mask``; all of them when none is.
+
+    A camera's mask can miss floor it sees: camera 7 of ``default`` sees the corridor
+    through its door, a floor of another colour that its region grower does not take in,
+    and 144 of the 173 places where camera 8 sees the robot too lie there. A graph walk set
+    down there pairs detections whose handover point has no clearance in camera 7, which
+    the graph service rightly refuses; the main job walked camera 7 four times (about 17 s
+    each) before one of its walks crossed the threshold.
+    """
+    from relay.handover import clearance_map, sample_clearance
+
+    if not points:
+        return []
+    # The robot's centre as the simulator's truth has it: its base's top, projected.
+    z = world.scenario.robot.base_height
+    pixels = [world.pixel_of(cam, x, y, z, occluded_ok=True) for x, y in points]
+    seen = [i for i, px in enumerate(pixels) if px is not None]
+    clear = sample_clearance(clearance_map(mask), np.array([pixels[i] for i in seen]
+                                                           ).reshape(-1, 2))
+    kept = [points[i] for i, c in zip(seen, clear, strict=True) if c >= clearance_px]
+    return kept or list(points)
+
+
 class BusRunner:
     """A :class:`relay.experiment.TraversalRunner` over the bus (planner + controllers +
     learned detectors), scored on the simulator's truth."""
@@ -816,6 +842,9 @@ class Experiment:
             starts = (shared_points(self.world, cam, others or
                                     [c for c in self.cameras if c != cam])
                       or floor_points(self.world, cam))
+            # Set down on floor the camera knows to be drivable, inside the walk's margin.
+            starts = on_learned_floor(self.world, cam, starts, masks[cam],
+                                      GRAPH_WALK_MARGIN_PX)
             if not starts:
                 raise RunError(f"camera {cam} sees no free floor point to walk from")
             x, y = rng.choice(starts)

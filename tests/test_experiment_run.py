@@ -34,6 +34,8 @@ from relay.experiment_run import (
     join_pass_through,
     make_masks,
     next_walk_camera,
+    on_learned_floor,
+    shared_points,
 )
 from relay.fakebus import FakeBus
 from relay.human_baseline import HumanBaseline
@@ -273,6 +275,30 @@ def test_the_next_graph_walk_is_in_a_camera_still_without_edges_walked_least():
     full = CameraGraph(cams, (*most.edges, edge("4", "3")))
     assert next_walk_camera(cams, full, {"1": 1, "2": 1, "3": 2, "4": 5}) == "1"
     assert next_walk_camera(cams, full, {"1": 2, "2": 1, "3": 2, "4": 5}) == "2"
+
+
+def test_graph_walks_start_on_floor_the_camera_knows_to_be_drivable(two_rooms):
+    points = shared_points(two_rooms, "A", ["B", "C"])
+    assert len(points) > 10
+    lower = np.zeros((480, 640), np.uint8)
+    lower[300:] = 255  # the camera's learned floor: the bottom of the image only
+    kept = on_learned_floor(two_rooms, "A", points, lower, 12.0)
+
+    def centre(point):
+        return two_rooms.pixel_of("A", *point, two_rooms.scenario.robot.base_height)
+
+    for point in points[::25]:  # the robot's centre, as the truth has it
+        two_rooms.place_robot(*point, 0.0)
+        assert two_rooms.truth("A").center == pytest.approx(centre(point))
+    assert 0 < len(kept) < len(points)
+    for point in points:
+        u, v = centre(point)
+        # 12 px from the mask's edge (row 299 is the last off it; at the centre's pixel)
+        # and from the image border (pixel centres at integers)
+        inside = round(v) - 299 >= 12 and 11.5 <= u <= 627.5 and v <= 467.5
+        assert (point in kept) == inside, (point, u, v)
+    # No place on the learned floor: every place, rather than no walk at all.
+    assert on_learned_floor(two_rooms, "A", points, np.zeros_like(lower), 12.0) == points
 
 
 def test_default_cycle():
