@@ -71,6 +71,9 @@ class GraphServiceSettings:
     min_clearance_px: float = setting(
         5.0, "a handover point needs this clearance in both cameras (px; to obstacles, and "
              "to the image border less the robot's half-size)")
+    clearance_share: float = setting(
+        0.5, "the handover point is the most central co-detection with at least this share "
+             "of its cluster's best clearance (1 = the one with the best clearance)")
     rebuild_period_s: float = setting(1.0, "how often new co-detections are clustered (s)")
     track_availability: bool = setting(True, "follow the cameras' liveliness tokens")
 
@@ -81,7 +84,8 @@ class GraphServiceSettings:
     def handover(self) -> HandoverSettings:
         return HandoverSettings(eps_px=self.eps_px, min_neighbors=self.min_neighbors,
                                 min_support=self.min_support,
-                                min_clearance_px=self.min_clearance_px)
+                                min_clearance_px=self.min_clearance_px,
+                                clearance_share=self.clearance_share)
 
 
 @dataclass(frozen=True)

@@ -52,10 +52,17 @@ class HandoverSettings:
     min_support: int = 12  # pairs a cluster needs before it yields edges
     max_cluster_pixels: int = 200  # cluster pixels kept on an edge (an even sample)
     min_clearance_px: float = 5.0  # an edge's handover point needs this much in both cameras
+    # The handover point is the most central of a cluster's pairs with at least this share
+    # of its best clearance (min of the two cameras'); 1 = the pair with the best clearance.
+    # The best clearance is often deep in a room beside a doorway, off the way through it:
+    # camera 7's point sat 0.7 m into its room beside its door; the robot drove there and back.
+    clearance_share: float = 0.5
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.eps_px) and self.eps_px > 0):
             raise ValueError(f"eps_px must be finite and > 0 px, got {self.eps_px}")
+        if not 0.0 <= self.clearance_share <= 1.0:
+            raise ValueError(f"clearance_share must be in [0, 1], got {self.clearance_share}")
         if not np.isfinite(self.min_clearance_px):
             raise ValueError(f"min_clearance_px must be finite, got {self.min_clearance_px}")
         for name in ("min_neighbors", "min_support", "max_cluster_pixels"):
@@ -292,8 +299,11 @@ def find_clusters(cam_a: str, cam_b: str, pairs: np.ndarray,
 
     ``pairs`` are rows (u_a, v_a, u_b, v_b) or (..., extent_a, extent_b) (see
     :func:`as_pairs`); ``clear_a`` / ``clear_b`` are :func:`clearance_map` of the two
-    drivable masks. Without one that camera does not count in the choice (or, without
-    both, the cluster's most central core pair is chosen).
+    drivable masks. A cluster's handover point is its most central core pair (nearest the
+    median of its pairs) among those whose clearance, the min of the two cameras', is at
+    least ``clearance_share`` of the best and at least ``min_clearance_px``. A camera
+    without a mask does not count in the clearance (without both, the most central core
+    pair is chosen).
     """
     if cam_a == cam_b:
         raise HandoverError(f"pairs need two different cameras, got {cam_a!r} twice")
@@ -325,7 +335,12 @@ def _select(cam_a: str, cam_b: str, pairs: np.ndarray, members: np.ndarray,
     score = _score(*_clearances(clear_a, clear_b, candidates))
     centre = np.median(cluster[:, :4], axis=0)
     offcentre = np.linalg.norm(candidates[:, :4] - centre, axis=1)
-    best = np.lexsort((offcentre, -score))[0]  # highest score, then most central
+    # The most central pair with enough clearance (the best score, then the most central,
+    # when none has: no mask, or every pair below min_clearance_px).
+    top = float(score.max())
+    enough = score >= max(settings.min_clearance_px, settings.clearance_share * top)
+    best = (int(np.flatnonzero(enough)[np.argmin(offcentre[enough])]) if enough.any()
+            else int(np.lexsort((offcentre, -score))[0]))
     # Refine to the median of the chosen pair's neighbourhood: one noisy detection does not
     # set the point, and the median of real pairs stays a consistent (a, b) identity.
     near = np.linalg.norm(cluster[:, :4] - candidates[best, :4], axis=1) <= settings.eps_px / 2

@@ -82,7 +82,8 @@ def test_outliers_are_dropped_and_never_chosen():
     assert np.linalg.norm(pb - pa[::-1] * 0.8) < 3.0  # a consistent identity, not an outlier
 
 
-def test_selection_takes_the_largest_min_clearance_of_the_two_cameras():
+@pytest.mark.parametrize("share", [1.0, 0.5])
+def test_selection_takes_the_most_central_pair_with_enough_min_clearance_of_the_two(share):
     rng = np.random.default_rng(3)
     # a strip of pairs along u in a (v = 240); in b the same strip mirrored
     ua = np.linspace(100, 540, 221)
@@ -93,15 +94,21 @@ def test_selection_takes_the_largest_min_clearance_of_the_two_cameras():
     mask_a[:, 450:] = 0  # a: obstacle on the right -> best a is left of 450
     mask_b = np.full((H, W), 255, np.uint8)
     mask_b[:, :300] = 0  # b: obstacle on its left, i.e. for a's u > 339
-    clusters = find_clusters("a", "b", pairs, clearance_map(mask_a), clearance_map(mask_b))
+    clusters = find_clusters("a", "b", pairs, clearance_map(mask_a), clearance_map(mask_b),
+                             HandoverSettings(clearance_share=share))
     assert len(clusters) == 1
     c = clusters[0]
     # With the image borders as obstacles: clearance_a = min(450 - u, u + 1, 240) and
     # clearance_b = min(340 - u, u + 1, 240); their min peaks at u ~ 170 with 170 px.
     def score(u):
         return min(450 - u, u + 1, 240, 340 - u)
-    assert c.score == pytest.approx(max(score(u) for u in ua), abs=3)
-    assert 160 <= c.pixel_a[0] <= 180
+    best = max(score(u) for u in ua)
+    if share == 1.0:  # the best clearance itself
+        assert c.score == pytest.approx(best, abs=3)
+        assert 160 <= c.pixel_a[0] <= 180
+    else:  # half of it (85 px, u in [84, 255]), nearest the strip's middle (u = 320)
+        assert c.score == pytest.approx(share * best, abs=3)
+        assert 249 <= c.pixel_a[0] <= 257
     u = c.pixel_a[0]
     assert c.clearance_a == pytest.approx(min(450 - u, u + 1, 240), abs=1.5)
 
@@ -191,6 +198,9 @@ def test_minimum_support_and_bad_input():
         edges_between("a", "a", few)
     with pytest.raises(ValueError, match="eps_px"):
         HandoverSettings(eps_px=0)
+    for share in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="clearance_share"):
+            HandoverSettings(clearance_share=share)
 
 
 def test_without_masks_the_most_central_pair_is_chosen():
