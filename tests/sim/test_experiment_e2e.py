@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 from pathlib import Path
 
@@ -106,9 +107,13 @@ def test_experiment_end_to_end_on_the_learned_system(installed, tmp_path):
     for rec in body["records"]:
         assert rec["state"] in ("succeeded", "failed", "aborted")
         assert rec["traversal_s"] >= 0 and rec["premove_s"] >= 0
-        # The scorer's truth: the robot's true path, against the human's shortest one.
+        # The scorer's truth: the robot's true path, against the human's shortest one. A
+        # success may be shorter: the robot stops up to 5 px short of the target (about
+        # 5 cm here), and the human's path keeps its clearance around the furniture (a
+        # 0.54 m leg: the robot's 0.46 m, stopped 3.2 px short, was correct).
         assert rec["human_path_m"] > 0 and len(rec["path"]) >= 2
-        assert rec["path_m"] >= 0.9 * rec["human_path_m"] or rec["state"] != "succeeded"
+        assert rec["path_m"] >= math.dist(rec["path"][0], rec["path"][-1]) - 1e-9
+        assert rec["path_m"] >= 0.8 * rec["human_path_m"] or rec["state"] != "succeeded"
     assert body["summary"]["successes"] >= 1, body["summary"]
     assert all(h > 0 for h in body["human_s"])
     # Every process the experiment started has exited.
