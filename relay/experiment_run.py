@@ -844,7 +844,7 @@ class Experiment:
                       or floor_points(self.world, cam))
             # Set down on floor the camera knows to be drivable, inside the walk's margin.
             starts = on_learned_floor(self.world, cam, starts, masks[cam],
-                                      GRAPH_WALK_MARGIN_PX)
+                                      base.boundary_margin_px)
             if not starts:
                 raise RunError(f"camera {cam} sees no free floor point to walk from")
             x, y = rng.choice(starts)

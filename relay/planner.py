@@ -712,7 +712,7 @@ class Relay:
         best = max(self.latest[c].score for c in trusted)
         floor = self.settings.weak_sighting_ratio * best
         strong = [c for c in trusted if self.latest[c].score >= floor]
-        return [c for c in strong if self.latest[c].whole] or strong
+        return [c for c in strong if self._wholly_seen(c)] or strong
 
     def _unavailable_why(self, t: _Traversal) -> str:
         """``"; unavailable: 8 (silent), ..."`` for a no-path detail ("" when none is)."""
