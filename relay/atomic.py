@@ -3,27 +3,42 @@
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
+import threading
 from pathlib import Path
+
+# Temporary files of the writes in progress in this process: a process that must exit
+# abruptly (an orphaned install worker past its grace) removes them first.
+_unfinished: set[Path] = set()
+_unfinished_lock = threading.Lock()
 
 
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to a temp file beside ``path``, fsync it, then rename it over ``path``.
 
-    A process killed mid-write leaves the previous file intact (and at most a stray
-    ``.<name>.*.tmp`` beside it, never a truncated ``path``).
+    A process killed mid-write leaves the previous file intact (and, killed with SIGKILL,
+    at most a stray ``.<name>.*.tmp`` beside it, never a truncated ``path``); an
+    exception or interrupt at any point, the temp file's creation included, removes it.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # The name is chosen before the file exists (not by mkstemp, which returns it only
+    # after creating it): an interrupt between the two would leave a file nobody knows.
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    with _unfinished_lock:
+        _unfinished.add(tmp)
     try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+    finally:
+        with _unfinished_lock:
+            _unfinished.discard(tmp)
     try:  # make the rename itself durable
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
@@ -32,3 +47,19 @@ def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
             os.close(dfd)
     except OSError:
         pass
+
+
+def remove_unfinished() -> int:
+    """Remove the temp files of this process's writes still in progress (their targets
+    keep their previous content); for a process about to ``os._exit`` while another
+    thread may be writing. Returns how many were removed."""
+    with _unfinished_lock:
+        pending = list(_unfinished)
+    removed = 0
+    for tmp in pending:
+        try:
+            tmp.unlink()
+            removed += 1
+        except FileNotFoundError:
+            pass  # the write finished (renamed) or never created it
+    return removed

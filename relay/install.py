@@ -71,7 +71,7 @@ from typing import Any, TextIO
 import cv2
 import numpy as np
 
-from relay.atomic import write_atomic
+from relay.atomic import remove_unfinished, write_atomic
 from relay.detector.collect import CollectSettings, WalkChunk, chunks, save_chunk
 from relay.detector.train import TrainSettings, torch_threads
 
@@ -186,6 +186,7 @@ def _init_worker(parent_pid: int) -> None:
         # grace ends (stuck in a long native call) loses at most its unwritten part; the
         # pool's loop would otherwise wait for work from the dead parent forever.
         time.sleep(WORKER_ORPHAN_GRACE_S)
+        remove_unfinished()  # a write cut by the exit leaves no temp file behind
         os._exit(130)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
