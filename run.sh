@@ -28,12 +28,17 @@ stamp="$venv/.robot-relay-installed"
 wanted="$(cat pyproject.toml run.sh | sha256sum | cut -d' ' -f1) $torch_spec"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$wanted" ]; then
   echo "run.sh: installing Robot-Relay and its dependencies into $venv" >&2
-  # --no-compile: byte-compiling all of torch took 17 s of the 25 s its install took; Python
-  # compiles the modules a program imports when it first imports them (3 s once for torch).
+  # --no-compile, then one compileall on every core: pip byte-compiles package by package on
+  # one core (17 s of torch's 25 s install). The bytecode must be written here: where
+  # PYTHONDONTWRITEBYTECODE is set, imports never write it, and every process would compile
+  # torch again when it imports it (4.4 s instead of 2.0 s, for each operator and test
+  # process). A file that does not compile (a package's test data) only stays uncompiled.
   pip=("$venv/bin/python" -m pip install --quiet --no-compile)
   "${pip[@]}" --upgrade pip
   "${pip[@]}" "$torch_spec"
   "${pip[@]}" -e ".[dev]"
+  site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+  "$venv/bin/python" -m compileall -q -j 0 "$site" >/dev/null 2>&1 || true
   echo "$wanted" > "$stamp"
 fi
 
