@@ -249,9 +249,12 @@ class ControllerOperatorSettings:
              "centre and the floor point under it")
 
     robot_margin_share: float = setting(
-        0.3, "keep the detected centre this share of the robot's half-width (at its image "
+        0.0, "keep the detected centre this share of the robot's half-width (at its image "
              "row, from the mask sidecar's robot_width, measured on the install's spins) plus "
-             "robot_margin_extra_px inside the mask, except near the goal; 0 = off")
+             "robot_margin_extra_px inside the mask, except near the goal; 0 = off (the "
+             "default: the field's clearance cost keeps paths off walls, and any margin also "
+             "keeps the robot off floor it may use: 0.3 cost 2.5 % of the default building's "
+             "time; raise it where a touch costs more than time)")
     robot_margin_extra_px: float = setting(3.0, "added to the robot-width margin (px)")
 
     def __post_init__(self) -> None:
