@@ -24,17 +24,26 @@ def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     # The name is chosen before the file exists (not by mkstemp, which returns it only
     # after creating it): an interrupt between the two would leave a file nobody knows.
     tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    ours = True  # a file at tmp is this write's to remove
     with _unfinished_lock:
         _unfinished.add(tmp)
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            # Not ours (a dead process's with this pid and 32 random bits): leave it be.
+            ours = False
+            with _unfinished_lock:
+                _unfinished.discard(tmp)
+            raise
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        if ours:
+            tmp.unlink(missing_ok=True)
         raise
     finally:
         with _unfinished_lock:

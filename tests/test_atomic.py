@@ -74,3 +74,17 @@ def test_remove_unfinished_takes_the_temp_file_of_a_write_still_in_progress(tmp_
     assert path.read_bytes() == b"before"
     assert len(errors) == 1 and isinstance(errors[0], FileNotFoundError)
     assert atomic.remove_unfinished() == 0  # nothing left in progress
+
+
+def test_a_temp_file_by_the_same_name_is_not_removed(tmp_path, monkeypatch):
+    """The temp name (pid and 32 random bits) taken by a file this write did not make:
+    a clear error, and that file and the target stay as they were."""
+    path = tmp_path / "graph.json"
+    path.write_bytes(b"before")
+    monkeypatch.setattr(atomic.secrets, "token_hex", lambda _n: "cafe0001")
+    other = tmp_path / f".graph.json.{os.getpid()}.cafe0001.tmp"
+    other.write_bytes(b"someone else's")
+    with pytest.raises(FileExistsError):
+        atomic.write_atomic(path, b"after")
+    assert other.read_bytes() == b"someone else's" and path.read_bytes() == b"before"
+    assert atomic.remove_unfinished() == 0 and other.exists()
