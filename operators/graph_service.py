@@ -56,6 +56,11 @@ class QueryError(ValueError):
     """A query the service cannot answer; the text is the error reply."""
 
 
+# The clustering defaults are HandoverSettings' own: one place, which both the service and
+# relay.handover's direct callers (tests, benchmarks, replays of a log) use.
+_HANDOVER = HandoverSettings()
+
+
 @dataclass(frozen=True)
 class GraphServiceSettings:
     graph_file: str = setting("relay-state/graph.json", "graph file, loaded at start and "
@@ -65,15 +70,20 @@ class GraphServiceSettings:
     mask_dir: str = setting("masks", "directory of <cam>.png drivable masks (clearances)")
     virtual: str = setting("", "virtual-camera json5 file ('' = none)")
     cameras: tuple[str, ...] = setting((), "cameras that are nodes from the start")
-    eps_px: float = setting(24.0, "cluster radius in the joint pixel space of two cameras (px)")
-    min_neighbors: int = setting(4, "pairs within eps_px that make a core pair (DBSCAN)")
-    min_support: int = setting(12, "co-detections a cluster needs before it gives edges")
+    eps_px: float = setting(
+        _HANDOVER.eps_px, "cluster radius in the joint pixel space of two cameras (px)")
+    min_neighbors: int = setting(
+        _HANDOVER.min_neighbors, "pairs within eps_px that make a core pair (DBSCAN)")
+    min_support: int = setting(
+        _HANDOVER.min_support, "co-detections a cluster needs before it gives edges")
     min_clearance_px: float = setting(
-        5.0, "a handover point needs this clearance in both cameras (px; to obstacles, and "
-             "to the image border less the robot's half-size)")
+        _HANDOVER.min_clearance_px, "a handover point needs this clearance in both cameras "
+                                    "(px; to obstacles, and to the image border less the "
+                                    "robot's half-size)")
     clearance_share: float = setting(
-        0.5, "the handover point is the most central co-detection with at least this share "
-             "of its cluster's best clearance (1 = the one with the best clearance)")
+        _HANDOVER.clearance_share, "the handover point is the most central co-detection with "
+                                   "at least this share of its cluster's best clearance "
+                                   "(1 = the one with the best clearance)")
     rebuild_period_s: float = setting(1.0, "how often new co-detections are clustered (s)")
     track_availability: bool = setting(True, "follow the cameras' liveliness tokens")
 

@@ -259,3 +259,13 @@ def test_the_simulator_declares_a_token_per_camera_it_publishes():
         runner.request_stop()
         thread.join(10)
     assert not thread.is_alive()
+
+
+def test_the_service_clusters_with_the_handover_defaults_and_passes_its_own_on():
+    """The service's clustering settings are relay.handover's by default (a replay of a log
+    with HandoverSettings() gives the service's graph), and each flag reaches it."""
+    from relay.handover import HandoverSettings
+
+    assert GraphServiceSettings().handover() == HandoverSettings()
+    assert GraphServiceSettings(clearance_share=1.0, eps_px=12.0).handover() == \
+        HandoverSettings(clearance_share=1.0, eps_px=12.0)
