@@ -33,8 +33,6 @@ def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
         except FileExistsError:
             # Not ours (a dead process's with this pid and 32 random bits): leave it be.
             ours = False
-            with _unfinished_lock:
-                _unfinished.discard(tmp)
             raise
         with os.fdopen(fd, "wb") as f:
             f.write(data)
