@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from relay.detector.model import DetectorConfig, mask_crop, mask_crop_plain
+from relay.detector.model import DetectorConfig, mask_crop, mask_crop_plain, mask_crops
 
 
 def per_crop_us(fn: Callable[..., np.ndarray], crops: np.ndarray, bgs: np.ndarray,
@@ -58,6 +58,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"plain numpy   {plain:8.1f} us/crop")
     print(f"mask_crop     {fast:8.1f} us/crop")
     print(f"ratio fast / plain: {fast / plain:.2f}; outputs equal: {equal}")
+    batch = 32  # a refiner training batch (masked MASK_CHUNK crops at a time)
+    best = float("inf")
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        out = [mask_crops(crops[i:i + batch], bgs[i:i + batch], cfg)
+               for i in range(0, len(crops), batch)]
+        best = min(best, time.perf_counter() - t0)
+    batched = best / len(crops) * 1e6
+    same = all(np.array_equal(m, mask_crop_plain(c, b, cfg))
+               for m, c, b in zip(np.concatenate(out), crops, bgs, strict=True))
+    print(f"mask_crops    {batched:8.1f} us/crop in batches of {batch}")
+    print(f"ratio batched / plain: {batched / plain:.2f}; outputs equal: {same}")
+    equal = equal and same
     return 0 if equal else 1
 
 

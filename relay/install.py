@@ -73,7 +73,7 @@ import numpy as np
 
 from relay.atomic import remove_unfinished, write_atomic
 from relay.detector.collect import CollectSettings, WalkChunk, chunks, save_chunk
-from relay.detector.train import TrainSettings, torch_threads
+from relay.detector.train import TrainSettings, side_by_side, task_threads, torch_threads
 
 MANIFEST_VERSION = 1
 STAGES_POSITION = ["position", "refiner"]
@@ -212,7 +212,7 @@ def _install_one(job: tuple) -> tuple[str, dict[str, Any] | None, str]:
     try:
         if _worker_stopping:
             raise KeyboardInterrupt  # queued before the stop: not started
-        torch.set_num_threads(train.threads)  # resolved by install_many: never 0 here
+        torch.set_num_threads(task_threads(train.threads))  # resolved by install_many: not 0
         inst = Installer(install_dir, collect, train, CameraBar(cam), scenario=scenario)
         return cam, inst.camera(cam), ""
     except InstallError as exc:
@@ -231,10 +231,11 @@ def install_many(install_dir: Path, cams: list[str], collect: CollectSettings,
                  say: Callable[[str], None] | None = None,
                  bar: ProgressBar | None = None) -> dict[str, dict[str, Any] | str]:
     """The whole install of several simulated cameras, ``jobs`` at a time in worker
-    processes (training uses ``train.threads`` threads each, by default the cores divided
-    by ``jobs``, so ``jobs`` up to the number of cores divides the wall time). Every camera
-    gets a world of its own, so its data do not depend on ``jobs`` or on the order (its
-    networks do, through the thread count: torch's float sums differ with it).
+    processes (each uses ``train.threads`` cores, by default the cores divided by ``jobs``,
+    so ``jobs`` up to the number of cores divides the wall time). Every camera gets a world
+    of its own, so its data do not depend on ``jobs`` or on the order; its networks do
+    not either on one or two cores each (:func:`relay.detector.train.task_threads`), and
+    do from four (torch's float sums differ with its thread count).
     Returns, per camera, its result or the error that stopped it; one camera's failure does
     not stop the others."""
     say = say or (lambda text: print(text, flush=True))
@@ -593,7 +594,7 @@ class Installer:
         ck = load_checkpoint(data.position_path)
         world = self.step_world()
         summary = collect_walk(world, cam, data.root, Detector(ck.model, cam), self.collect,
-                               progress=self.bar)
+                               progress=self.bar, ahead=side_by_side(self.train.threads))
         self.bar.end()
         data.finish("walk", settings, inputs, walk_outputs(data, self.collect.walk_frames),
                     _jsonable(summary), time.perf_counter() - t0)
@@ -698,8 +699,7 @@ class Installer:
             POSITION_VERSION,
             background_image,
             position_data,
-            train_position,
-            train_refiner,
+            train_position_and_refiner,
         )
 
         settings = position_settings(self.train)
@@ -721,11 +721,7 @@ class Installer:
             raise InstallError(f"camera {data.cam}: {w}x{h} px frames: {exc}") from None
         # As install_camera: the empty scene travels in the checkpoint (masked orientation).
         model.set_background(background_image(data.root))
-        self.bar("position", 0, self.train.max_steps)  # the bar's clock starts here
-        metrics = train_position(model, pdata, self.train, self.bar)
-        self.bar.end()
-        self.bar("refiner", 0, self.train.steps_of("refiner"))
-        metrics.update(train_refiner(model, pdata, self.train, self.bar))
+        metrics = train_position_and_refiner(model, pdata, self.train, self.bar)
         self.bar.end()
         summary = {"camera": data.cam, "stages": STAGES_POSITION, "frames": len(pdata.frames),
                    "source": data.manifest["source"], **data.entry(first)["summary"]}
@@ -869,7 +865,7 @@ class Installer:
     def _threads(self) -> None:
         import torch
 
-        torch.set_num_threads(torch_threads(self.train.threads))
+        torch.set_num_threads(task_threads(self.train.threads))
 
 
 def _read_recordings(paths: list[Path]) -> tuple[list[bytes], list[int], tuple[int, int]]:

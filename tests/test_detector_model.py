@@ -20,6 +20,7 @@ from relay.detector.model import (
     load_checkpoint,
     mask_crop,
     mask_crop_plain,
+    mask_crops,
     orientation_crop,
     refiner_crop,
     save_checkpoint,
@@ -185,6 +186,7 @@ def test_mask_crop_equals_its_plain_numpy_definition(side: int) -> None:
     """The fast mask (histogram medians, pairwise channel maxima) is bit-for-bit the plain
     one: odd and even pixel counts, dark crops, a black background, exposure gains."""
     rng = np.random.default_rng(side)
+    crops, bgs = [], []
     for k in range(40):
         crop = rng.integers(0, 256, (side, side, 3), dtype=np.uint8)
         if k % 3 == 0:
@@ -197,6 +199,13 @@ def test_mask_crop_equals_its_plain_numpy_definition(side: int) -> None:
             crop[: side // 2] = 200  # many equal brightness values around the median
         np.testing.assert_array_equal(mask_crop(crop, bg, SMALL),
                                       mask_crop_plain(crop, bg, SMALL), err_msg=f"{k}")
+        crops.append(crop)
+        bgs.append(bg)
+    # A batch at once (the refiner's training batches): each crop as it is alone.
+    batch = mask_crops(np.stack(crops), np.stack(bgs), SMALL)
+    for k, (crop, bg) in enumerate(zip(crops, bgs, strict=True)):
+        np.testing.assert_array_equal(batch[k], mask_crop_plain(crop, bg, SMALL),
+                                      err_msg=f"batch {k}")
 
 
 def test_background_shape_is_checked_and_mirror_average_is_a_valid_heading() -> None:

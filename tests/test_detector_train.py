@@ -7,6 +7,7 @@ import io
 import itertools
 import math
 import shutil
+import threading
 
 import cv2
 import numpy as np
@@ -164,7 +165,7 @@ def test_weight_average_is_what_the_loop_evaluates_and_keeps() -> None:
     seen: list[float] = []
     trained: list[float] = []
 
-    def step_fn(_step: int) -> torch.Tensor:  # the loss pulls the weight up, step by step
+    def loss_fn(_batch: None) -> torch.Tensor:  # the loss pulls the weight up, step by step
         trained.append(float(net.weight.detach()))
         return -net.weight.sum()
 
@@ -172,9 +173,9 @@ def test_weight_average_is_what_the_loop_evaluates_and_keeps() -> None:
         seen.append(float(net.weight.detach()))
         return {"score": -seen[-1]}  # the larger the weight, the better
 
-    _Loop("t", net.parameters(), s, lambda *_: None, ema=0.5).run(net, step_fn, eval_fn,
-                                                                  "score")
-    # step_fn reads the weight before each step: trained[k] is the weight after k steps.
+    _Loop("t", net.parameters(), s, lambda *_: None, ema=0.5).run(
+        net, lambda _step: None, loss_fn, eval_fn, "score")
+    # loss_fn reads the weight before each step: trained[k] is the weight after k steps.
     # The average starts at the initial weight 0; decays 1/10, 2/11 (warm-up) after steps
     # 1 and 2, when the first evaluation sees it.
     d1, d2 = 1 / 10, 2 / 11
@@ -695,3 +696,170 @@ def test_spin_frames_join_the_orientation_set_with_fitted_headings(world: World,
     it = iter(np.random.default_rng(9).uniform(-math.pi, math.pi, len(answers)))
     assert train_with_spin_headings(model, root, walk, s, cb=lambda *_: None) == {
         "spin_heading_frames": 0}
+
+
+# -- work side by side ----------------------------------------------------------------------------
+
+def test_batches_made_ahead_are_the_batches_made_when_asked() -> None:
+    """_Batches calls make in step order on its own thread when ahead: the same batches,
+    the builder's error is raised at its step, and leaving early stops the thread."""
+    from relay.detector.train import _Batches
+
+    def run(ahead: bool, n: int, take: int) -> tuple[list, set[str]]:
+        rng = np.random.default_rng(5)
+        threads: set[str] = set()
+
+        def make(step: int) -> tuple[int, float]:
+            threads.add(threading.current_thread().name)
+            return step, float(rng.standard_normal())
+
+        with _Batches(make, n, ahead) as batches:
+            got = [batches.get(k) for k in range(1, take + 1)]
+        assert batches.thread is None or not batches.thread.is_alive()
+        return got, threads
+
+    serial, where = run(False, 6, 6)
+    assert where == {threading.current_thread().name}
+    ahead, where_ahead = run(True, 6, 6)
+    assert ahead == serial and where_ahead == {"batches"}
+    early, _ = run(True, 10_000, 2)  # early stopping: the thread does not build on
+    assert early == serial[:2]
+
+    def broken(step: int) -> int:
+        if step == 3:
+            raise ValueError("bad frame")
+        return step
+
+    for ahead_ in (False, True):
+        with _Batches(broken, 5, ahead_) as batches:
+            assert [batches.get(1), batches.get(2)] == [1, 2]
+            with pytest.raises(ValueError, match="bad frame"):
+                batches.get(3)
+
+
+def test_cpu_time_is_shared_among_the_loops_running_at_once() -> None:
+    from relay.detector.train import _CpuShares
+
+    now = [0.0]
+    shares = _CpuShares(clock=lambda: now[0])
+    with shares.share() as first:
+        now[0] = 4.0  # alone: all of it
+        assert first() == pytest.approx(4.0)
+        with shares.share() as second:
+            now[0] = 10.0  # two at once: half each
+            assert second() == pytest.approx(3.0)
+            assert first() == pytest.approx(7.0)
+        now[0] = 12.0  # alone again
+        assert first() == pytest.approx(9.0)
+
+
+def _position_and_refiner(spin_dir, threads: int, **kw) -> tuple[DetectorModel, dict, list]:
+    from relay.detector.train import train_position_and_refiner
+
+    data = position_data(spin_dir, 0.2)
+    torch.manual_seed(0)
+    model = DetectorModel(DetectorConfig())
+    model.set_background(background_image(spin_dir))
+    s = TrainSettings(max_steps=kw.pop("max_steps", 6), refiner_steps=kw.pop("refiner_steps", 8),
+                      batch=4, eval_every=3, patience=10, max_seconds=600, threads=threads)
+    calls: list[tuple[str, int, int]] = []
+    out = train_position_and_refiner(model, data, s, kw.pop(
+        "cb", lambda stage, step, total, _info: calls.append((stage, step, total))))
+    return model, out, calls
+
+
+def test_position_and_refiner_side_by_side_are_the_nets_trained_one_after_the_other(
+        spin_dir) -> None:
+    """On two cores the position net and refiner train at once, each on one torch thread:
+    the weights are those of training them one after the other on one core, bit for bit;
+    progress is one stage that completes."""
+    torch.set_num_threads(1)  # the installer's task_threads on one or two cores
+    one, out_one, calls_one = _position_and_refiner(spin_dir, threads=1)
+    two, out_two, calls_two = _position_and_refiner(spin_dir, threads=2)
+    for (name, a), b in zip(one.state_dict().items(), two.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    assert out_one["position_steps"] == out_two["position_steps"] == 6
+    assert out_one["refiner_steps"] == out_two["refiner_steps"] == 8
+    assert {stage for stage, *_ in calls_one} == {"position", "refiner"}
+    assert {stage for stage, *_ in calls_two} == {"position + refiner"}
+    assert calls_two[0] == ("position + refiner", 0, 14)
+    assert calls_two[-1] == ("position + refiner", 14, 14)
+
+
+def test_work_side_by_side_stops_together_and_raises_the_error(spin_dir) -> None:
+    """An error in the refiner stops the position net at its next step and is raised; an
+    interrupt of the position net stops the refiner before it ends."""
+    from relay.detector import train as T
+
+    data = position_data(spin_dir, 0.2)
+    model = DetectorModel(DetectorConfig())  # no background: the refiner refuses to start
+    s = TrainSettings(max_steps=100_000, batch=4, eval_every=1, patience=100_000,
+                      max_seconds=1e6, threads=2)
+    steps: list[int] = []
+    with pytest.raises(ValueError, match="refine_mask needs the model's background"):
+        T.train_position_and_refiner(model, data, s, lambda stage, step, total, _i:
+                                     steps.append(step))
+    assert max(steps) < 1000  # stopped long before its budget
+
+    model.set_background(background_image(spin_dir))
+    seen: list[tuple[str, int]] = []
+
+    def interrupt(_stage: str, step: int, _total: int, info: dict) -> None:
+        seen.append((_stage, step))
+        if any(k.startswith("position_") for k in info):
+            raise KeyboardInterrupt  # Ctrl-C during the position net's evaluation
+
+    with pytest.raises(KeyboardInterrupt):
+        T.train_position_and_refiner(model, data, s, interrupt)
+    assert seen and all(step < 1000 for _stage, step in seen)
+    # Both stopped: no refiner or batch-building thread lives on.
+    assert not [t for t in threading.enumerate() if t.name in ("refiner", "batches")]
+
+
+class _PixelDetector:
+    """Test double that reads the frame only (the robot: pixels unlike the empty scene), so
+    it may run while the world renders on: the truth detector reads the world itself."""
+
+    def __init__(self, background: np.ndarray):
+        self.background = background.astype(np.int16)
+
+    def detect(self, frame: np.ndarray, with_heading: bool = True) -> DetectorOutput:
+        diff = np.abs(frame.astype(np.int16) - self.background).max(2) > 45
+        n, _, stats, cents = cv2.connectedComponentsWithStats(diff.astype(np.uint8))
+        if n < 2:
+            return DetectorOutput(False)
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        x, y, w, h, area = stats[k]
+        if area < 30:
+            return DetectorOutput(False)
+        return DetectorOutput(True, (float(x), float(y), float(x + w), float(y + h)),
+                              (float(cents[k][0]), float(cents[k][1])), None, 1.0)
+
+
+def test_walk_rendered_ahead_is_the_walk_rendered_in_turn(tmp_path) -> None:
+    """Rendering each next frame while the last is detected (guessing the command, going
+    back when the detection changed it) gives the walk of rendering them in turn: the same
+    chunks, byte for byte, and the world where the walk left it."""
+    settings = dataclasses.replace(TINY, walk_frames=2 * MIN_LEG_FRAMES,
+                                   chunk_frames=MIN_LEG_FRAMES // 2, walk_starts=2)
+    walks = {}
+    for ahead in (False, True):
+        w = World(load_scenario(SCENARIO_DIR / "default.json5"))
+        root = tmp_path / str(ahead)
+        out = collect_walk(w, CAM, root, _PixelDetector(w.static_view(CAM).image), settings,
+                           ahead=ahead)
+        walks[ahead] = (out, [dict(np.load(p)) for p in chunks(root, "walk")], w.snapshot())
+    (out_a, chunks_a, end_a), (out_b, chunks_b, end_b) = walks[False], walks[True]
+    assert len(chunks_a) == len(chunks_b) == 4
+    for a, b in zip(chunks_a, chunks_b, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert end_a == end_b
+    ahead_, again = out_b.pop("walk_rendered_ahead"), out_b.pop("walk_rendered_again")
+    assert (out_a.pop("walk_rendered_ahead"), out_a.pop("walk_rendered_again")) == (0, 0)
+    out_a.pop("walk_s"), out_b.pop("walk_s")
+    assert out_a == out_b
+    # Most frames were rendered ahead; the turns' starts were guessed wrong and redone.
+    assert ahead_ > 0.8 * settings.walk_frames and again > 0
+    assert out_a["walk_legs"] == 2  # and the robot was set down at the second leg's place

@@ -33,6 +33,9 @@ def camera_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return np.stack([right, down, fwd], axis=1)
 
 
+RAY_GRID_MARGIN = 64  # px around the image whose rays CameraModel.ray_grid keeps
+
+
 class CameraModel:
     """Intrinsics and pose of one simulated camera, with projection helpers."""
 
@@ -45,6 +48,7 @@ class CameraModel:
         self.K = np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
         self.R = camera_rotation(spec.yaw, spec.pitch, spec.roll)  # camera -> world
         self.center = np.array([spec.position[0], spec.position[1], spec.height])
+        self._rays: np.ndarray | None = None  # ray_grid's cache
 
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """World points (..., 3) -> camera-frame points (..., 3)."""
@@ -85,7 +89,19 @@ class CameraModel:
         """float32 unit rays (v1 - v0, u1 - u0, 3) for integer pixels [u0, u1) x [v0, v1).
 
         The rectangle may extend beyond the image (used to measure off-image silhouettes).
+        A copy cut from the rays of the whole image and ``RAY_GRID_MARGIN`` px around it,
+        made once (every frame of the robot needs the rays of its rectangle; each ray is
+        computed alone, so the cut is the rectangle's rays bit for bit); computed afresh for
+        a rectangle reaching further out.
         """
+        m = RAY_GRID_MARGIN
+        if -m <= u0 <= u1 <= self.width + m and -m <= v0 <= v1 <= self.height + m:
+            if self._rays is None:
+                self._rays = self._ray_grid(-m, -m, self.width + m, self.height + m)
+            return self._rays[v0 + m:v1 + m, u0 + m:u1 + m].copy()
+        return self._ray_grid(u0, v0, u1, v1)
+
+    def _ray_grid(self, u0: int, v0: int, u1: int, v1: int) -> np.ndarray:
         uu, vv = np.meshgrid(np.arange(u0, u1, dtype=np.float32),
                              np.arange(v0, v1, dtype=np.float32))
         xs = (uu - np.float32(self.cx)) / np.float32(self.fx)

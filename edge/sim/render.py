@@ -386,23 +386,38 @@ def _projected_box(cam: CameraModel, cx: float, cy: float, r: float, z0: float, 
     """Pixel rectangle [u0, u1) x [v0, v1) holding the projection of the box around a
     vertical cylinder (a pixel of margin on each side); None when the box straddles the
     camera plane."""
-    corners = np.array([[cx + a * r, cy + b * r, z] for a in (-1, 1) for b in (-1, 1)
-                        for z in (z0, z1)])
+    return _projected_boxes(cam, [(cx, cy, r, z0, z1)])[0]
+
+
+def _projected_boxes(cam: CameraModel, cylinders: list[tuple[float, float, float, float,
+                                                              float]]
+                     ) -> list[tuple[int, int, int, int] | None]:
+    """:func:`_projected_box` of each (cx, cy, r, z0, z1), their corners projected at once
+    (one projection instead of one per robot part: a tenth of a frame's render time)."""
+    cyl = np.array(cylinders, np.float64)
+    cx, cy, r, z0, z1 = (cyl[:, k:k + 1] for k in range(5))
+    # The eight corners of each, in the order (-x, -y, bottom), (-x, -y, top), (-x, +y, ...
+    sx, sy, up = _CORNER_SIGNS
+    corners = np.stack([cx + sx * r, cy + sy * r, np.where(up, z1, z0)], -1).reshape(-1, 3)
     uv, depth = cam.project(corners)
-    if (depth <= 0.02).any():
-        return None
-    u0, v0 = np.floor(uv.min(0)).astype(int) - 1
-    u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
-    return int(u0), int(v0), int(u1), int(v1)
+    uv, depth = uv.reshape(-1, 8, 2), depth.reshape(-1, 8)
+    lo = np.floor(uv.min(1)).astype(int) - 1
+    hi = np.ceil(uv.max(1)).astype(int) + 2
+    return [None if (depth[k] <= 0.02).any() else
+            (int(lo[k, 0]), int(lo[k, 1]), int(hi[k, 0]), int(hi[k, 1]))
+            for k in range(len(cylinders))]
 
 
-def _part_window(cam: CameraModel, cx: float, cy: float, r: float, z0: float, z1: float,
-                 origin: tuple[int, int], grid: tuple[int, int]) -> tuple[range, range]:
+_CORNER_SIGNS = (np.array([-1.0, -1, -1, -1, 1, 1, 1, 1]), np.array([-1.0, -1, 1, 1, -1, -1, 1, 1]),
+                 np.array([False, True] * 4))
+
+
+def _part_window(box: tuple[int, int, int, int] | None, origin: tuple[int, int],
+                 grid: tuple[int, int]) -> tuple[range, range]:
     """Rows and columns of a ray grid (``grid`` = (rows, cols) starting at pixel ``origin``)
-    inside a part's :func:`_projected_box`; the whole grid when that straddles the camera
-    plane."""
+    inside a part's projected box (:func:`_projected_box`); the whole grid when that
+    straddles the camera plane (None)."""
     hh, ww = grid
-    box = _projected_box(cam, cx, cy, r, z0, z1)
     if box is None:
         return range(hh), range(ww)
     ou, ov = origin
@@ -416,8 +431,14 @@ def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
     """Ray cast the robot inside its projected bounding rectangle; None if not in view."""
     x, y, th = pose
     rad, top = robot_extent(spec)
+    c, s = math.cos(th), math.sin(th)
+    parts = robot_parts(spec)
+    centres = [(x + c * px - s * py, y + s * px + c * py) for _, px, py, *_ in parts]
+    boxes = _projected_boxes(cam, [(x, y, rad, 0.0, top)] + [
+        (pcx, pcy, r, z0, z1) for (pcx, pcy), (_, _, _, r, z0, z1) in zip(centres, parts,
+                                                                         strict=True)])
     # Straddling the camera plane: the whole image.
-    u0, v0, u1, v1 = _projected_box(cam, x, y, rad, 0.0, top) or (0, 0, cam.width, cam.height)
+    u0, v0, u1, v1 = boxes[0] or (0, 0, cam.width, cam.height)
     if u1 <= 0 or v1 <= 0 or u0 >= cam.width or v0 >= cam.height:
         return None
     if (u1 - u0) * (v1 - v0) > max_pixels:  # absurdly close: clip to the image
@@ -426,17 +447,15 @@ def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
     hh, ww = d.shape[:2]
     d = d.reshape(-1, 3)
     o = cam.center.astype(np.float32)
-    c, s = math.cos(th), math.sin(th)
     best = np.full(d.shape[0], np.inf, np.float32)
     part = np.full(d.shape[0], -1, np.int8)
     is_top = np.zeros(d.shape[0], bool)
-    parts = robot_parts(spec)
     grid = (hh, ww)
-    for k, (_, px, py, r, z0, z1) in enumerate(parts):
-        pcx, pcy = x + c * px - s * py, y + s * px + c * py
+    for k, (_, _px, _py, r, z0, z1) in enumerate(parts):
+        pcx, pcy = centres[k]
         # Only the rays through the part's own projected bounding box can hit it: the
         # smaller parts (pole, mast, cap) cover a fraction of the robot's rectangle.
-        rows, cols = _part_window(cam, pcx, pcy, r, z0, z1, (u0, v0), grid)
+        rows, cols = _part_window(boxes[1 + k], (u0, v0), grid)
         sel = (np.arange(rows.start, rows.stop)[:, None] * ww +
                np.arange(cols.start, cols.stop)).ravel()
         if not sel.size:
@@ -465,8 +484,14 @@ def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
         ly = -s * (p[:, 0] - x) + c * (p[:, 1] - y)
         pk = part[idx]
         rgb = np.empty((idx.size, 3), np.float32)
-        normal = np.zeros((idx.size, 3), np.float32)
-        for k, (name, px, py, _r, _z0, _z1) in enumerate(parts):
+        # Side normals from each pixel's part axis, all parts at once; the centres float32 as
+        # a float32 array minus a number takes them.
+        axis = np.array(centres, np.float32)
+        side = np.stack([p[:, 0] - axis[pk, 0], p[:, 1] - axis[pk, 1], np.zeros(idx.size)], 1)
+        side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-6)
+        normal = np.where(is_top[idx][:, None], np.array([0, 0, 1], np.float32),
+                          side).astype(np.float32)
+        for k, (name, _px, _py, _r, _z0, _z1) in enumerate(parts):
             sel = pk == k
             if not sel.any():
                 continue
@@ -481,10 +506,6 @@ def render_robot(cam: CameraModel, view: StaticView, spec: RobotSpec,
                 ax, ay = lx[sel] / spec.radius, np.abs(ly[sel]) / spec.radius
                 arrow = top_sel & (ax > -0.35) & (ax < 0.8) & (ay < 0.42 * (0.8 - ax))
                 rgb[np.nonzero(sel)[0][arrow]] = ROBOT_ARROW
-            cxw, cyw = x + c * px - s * py, y + s * px + c * py
-            side = np.stack([p[sel, 0] - cxw, p[sel, 1] - cyw, np.zeros(sel.sum())], 1)
-            side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-6)
-            normal[sel] = np.where(top_sel[:, None], np.array([0, 0, 1], np.float32), side)
         lum = _shade(normal, light, ambient) * brightness
         color[idx] = (rgb * lum[:, None])[:, ::-1]
 

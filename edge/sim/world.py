@@ -60,6 +60,17 @@ class RobotTruth:
     heading_img: float | None  # rad, atan2(dv, du)
 
 
+@dataclass(frozen=True)
+class WorldState:
+    """What :meth:`World.snapshot` keeps: the clock, the collisions so far, the base's
+    state (pose, velocities, command, contact) and its noise generator's state."""
+
+    time_ns: int
+    n_collisions: int
+    robot: tuple[float, float, float, float, float, float, float, bool]
+    rng: dict
+
+
 class World:
     """One simulated floor with its cameras and one differential-drive robot."""
 
@@ -120,6 +131,24 @@ class World:
             return
         self.collisions.extend(self._robot.advance(dt_s, self.time_ns))
         self.time_ns += round(dt_s * 1e9)
+
+    def snapshot(self) -> WorldState:
+        """The state that :meth:`step`, :meth:`set_command` and :meth:`place_robot` change,
+        for :meth:`restore` (a walk that renders the next frame before it knows the
+        command, and goes back when it guessed wrong)."""
+        r = self._robot
+        return WorldState(self.time_ns, len(self.collisions),
+                          (r.x, r.y, r.theta, r.v, r.w, r.v_cmd, r.w_cmd, r.in_contact),
+                          r.rng.bit_generator.state)
+
+    def restore(self, state: WorldState) -> None:
+        """Back to a :meth:`snapshot` of this world: stepping on from here is the same as
+        stepping on from when it was taken."""
+        r = self._robot
+        self.time_ns = state.time_ns
+        del self.collisions[state.n_collisions:]
+        r.x, r.y, r.theta, r.v, r.w, r.v_cmd, r.w_cmd, r.in_contact = state.robot
+        r.rng.bit_generator.state = state.rng
 
     def place_robot(self, x: float, y: float, theta: float) -> None:
         """Teleport the robot (velocities zeroed); ValueError if the pose is in collision."""

@@ -38,6 +38,7 @@ import io
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -621,6 +622,14 @@ class _Walker:
         self.grace_closest = math.inf
         self.straight_for = 0
 
+    def expected_command(self) -> tuple[float, float]:
+        """What :meth:`command` returns next unless that frame's detection changes the plan:
+        the turn going on, else straight on (the walk renders the next frame with it while
+        it detects, and again when the detection changed it)."""
+        if self.turn_left > 0:
+            return 0.0, self.turn_w
+        return self.s.walk_speed, 0.0
+
     def command(self, seen: bool, center: tuple[float, float] | None,
                 box: Any = None) -> tuple[float, float]:
         """(v, w) for the next frame interval given this frame's detection (its box, when
@@ -724,10 +733,22 @@ class WalkChunk:
         self.clear()
 
 
+def _walk_frame(world: Any, cam: str, quality: int) -> tuple[np.ndarray, Any, int]:
+    """The camera's frame now as sent (JPEG), the truth (scoring only) and the stamp."""
+    return encode_jpeg(world.render(cam), quality), world.truth(cam), world.time_ns
+
+
+def _step_and_frame(world: Any, cam: str, quality: int, command: tuple[float, float],
+                    dt_s: float) -> tuple[np.ndarray, Any, int]:
+    world.set_command(*command)
+    world.step(dt_s)
+    return _walk_frame(world, cam, quality)
+
+
 def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSettings,
                  boundary: np.ndarray | None = None, start_xy: tuple[float, float] | None = None,
-                 progress: Progress | None = None, log: Callable[[str], None] | None = None
-                 ) -> dict[str, Any]:
+                 progress: Progress | None = None, log: Callable[[str], None] | None = None,
+                 ahead: bool = False) -> dict[str, Any]:
     """Random walk driven by ``detector`` (a :class:`relay.detector.model.Detector`).
 
     Writes ``root/walk_<k>.npz`` chunks of ``chunk_frames``; existing whole chunks count
@@ -739,7 +760,9 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     the place with the least labelled box area so far (:func:`label_area_per_place`, on
     the detections); or one leg from ``start_xy`` alone when given. The walker keeps what it
     learnt (visits, how turns show) from one leg to the next. If the robot stays unseen for
-    10 s it is put back where its leg started (the installer).
+    10 s it is put back where its leg started (the installer). ``ahead``: render each
+    next frame on a second thread while the frame before it is detected (a second core's
+    worth of speed; the same walk).
     """
     root = Path(root)
     done = valid_chunks(root, "walk", log)
@@ -797,41 +820,67 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     true_heading: list[float] = []  # scoring only: the labels' error in the summary
     label_err: list[np.ndarray] = []
     n_new = max(0, s.walk_frames - have)
-    for i in range(n_new):
-        jpegs.append(encode_jpeg(world.render(cam), q))
-        o = detector.detect(cv2.imdecode(jpegs[-1], cv2.IMREAD_COLOR), with_heading=False)
-        v, w = walker.command(o.seen, o.center, o.bbox)
-        straight = w == 0.0 and walker.straight_for > s.settle_frames
-        t = world.truth(cam)  # scoring the detections only (summary), never acted on
-        if o.seen and t.visible and t.center is not None:
-            err.append(math.dist(o.center, t.center))
-        true_heading.append(t.heading_img if t.heading_img is not None else math.nan)
-        missed += (not o.seen) and t.visible_fraction >= 0.99
-        chunk.add(world.time_ns, o.seen, o.center, o.bbox, v, w, straight)
-        boxes.append(np.array([o.bbox if o.seen else (np.nan,) * 4], float))
-        straights.append(np.array([straight]))
-        if walker.unseen > 10 * fps:
-            set_down(leg)
-            walker.unseen, resets = 0, resets + 1
-        if leg_of(have + i + 1) != leg and i < n_new - 1:  # the next leg, from its place
-            leg = leg_of(have + i + 1)
-            set_down(leg)
-            walker.restart()
-        world.set_command(v, w)
-        world.step(1.0 / fps)
-        if len(chunk) >= s.chunk_frames or i == n_new - 1:
-            lab = headings_from_segments(np.array(chunk.center, np.float64),
-                                         np.array(chunk.stamp, np.int64),
-                                         np.array(chunk.straight, bool))
-            chunk.save(root / f"walk_{k:03d}.npz", pack_encoded(jpegs))
-            jpegs.clear()
-            ok = np.isfinite(lab)
-            label_err.append(np.degrees(np.abs(wrap_angle(lab[ok] -
-                                                          np.array(true_heading)[ok]))))
-            true_heading.clear()
-            k += 1
-            if progress:
-                progress("walk", have + i + 1, s.walk_frames)
+    # With ``ahead`` the next frame is rendered on a second thread while this one is
+    # detected, with the command the walker gives unless the detection changes its plan
+    # (:meth:`_Walker.expected_command`); when it does (a turn starts, the robot is put back)
+    # the world goes back and renders it again. The frames are the same either way.
+    pool = ThreadPoolExecutor(1, thread_name_prefix="walk-render") if ahead else None
+    frame = _walk_frame(world, cam, q) if n_new else None
+    guesses = guessed_wrong = 0
+    try:
+        for i in range(n_new):
+            assert frame is not None
+            jpeg, t, stamp = frame
+            jpegs.append(jpeg)
+            guess = walker.expected_command()
+            guessed = None
+            if pool is not None and i < n_new - 1 and leg_of(have + i + 1) == leg:
+                before = world.snapshot()
+                guessed = pool.submit(_step_and_frame, world, cam, q, guess, 1.0 / fps)
+                guesses += 1
+            o = detector.detect(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), with_heading=False)
+            v, w = walker.command(o.seen, o.center, o.bbox)
+            straight = w == 0.0 and walker.straight_for > s.settle_frames
+            # t: scoring the detections only (summary), never acted on
+            if o.seen and t.visible and t.center is not None:
+                err.append(math.dist(o.center, t.center))
+            true_heading.append(t.heading_img if t.heading_img is not None else math.nan)
+            missed += (not o.seen) and t.visible_fraction >= 0.99
+            chunk.add(stamp, o.seen, o.center, o.bbox, v, w, straight)
+            boxes.append(np.array([o.bbox if o.seen else (np.nan,) * 4], float))
+            straights.append(np.array([straight]))
+            frame = guessed.result() if guessed is not None else None
+            put_back = walker.unseen > 10 * fps
+            if frame is not None and (put_back or (v, w) != guess):
+                world.restore(before)
+                frame, guessed_wrong = None, guessed_wrong + 1
+            if put_back:
+                set_down(leg)
+                walker.unseen, resets = 0, resets + 1
+            if leg_of(have + i + 1) != leg and i < n_new - 1:  # the next leg, from its place
+                leg = leg_of(have + i + 1)
+                set_down(leg)
+                walker.restart()
+            if frame is None:
+                world.set_command(v, w)
+                world.step(1.0 / fps)
+                frame = _walk_frame(world, cam, q) if i < n_new - 1 else None
+            if len(chunk) >= s.chunk_frames or i == n_new - 1:
+                lab = headings_from_segments(np.array(chunk.center, np.float64),
+                                             np.array(chunk.stamp, np.int64),
+                                             np.array(chunk.straight, bool))
+                chunk.save(root / f"walk_{k:03d}.npz", pack_encoded(jpegs))
+                jpegs.clear()
+                ok = np.isfinite(lab)
+                label_err.append(np.degrees(np.abs(wrap_angle(lab[ok] -
+                                                              np.array(true_heading)[ok]))))
+                true_heading.clear()
+                k += 1
+                if progress:
+                    progress("walk", have + i + 1, s.walk_frames)
+    finally:
+        if pool is not None:  # an interrupted walk: the render going on ends first
+            pool.shutdown(wait=True)
     world.set_command(0.0, 0.0)
     return {"walk_frames": int(s.walk_frames), "walk_new": n_new, "walk_resets": resets,
             "walk_starts": len(places), "walk_legs": n_legs,
@@ -842,4 +891,5 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
             "walk_missed_fully_visible": int(missed),
             **_label_error_summary(label_err),
             "walk_blocked_turns": walker.blocked_turns,
+            "walk_rendered_ahead": guesses - guessed_wrong, "walk_rendered_again": guessed_wrong,
             "collisions": len(world.collisions)}

@@ -255,17 +255,35 @@ def mask_crop(crop: np.ndarray, bg_crop: np.ndarray, cfg: DetectorConfig) -> np.
     than half of the crop). The mask ramps from ``mask_lo`` to ``mask_hi`` grey levels of difference
     and is dilated by a pixel so the silhouette edge survives.
     """
+    return mask_crops(crop[None], bg_crop[None], cfg)[0]
+
+
+MASK_CHUNK = 8  # crops masked in one pass: more are slower (their arrays leave the cache)
+
+
+def mask_crops(crops: np.ndarray, bg_crops: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """:func:`mask_crop` of each of a batch (B, h, w, 3) of crops, ``MASK_CHUNK`` at once."""
+    if len(crops) > MASK_CHUNK:
+        return np.concatenate([_mask_chunk(crops[i:i + MASK_CHUNK], bg_crops[i:i + MASK_CHUNK],
+                                           cfg) for i in range(0, len(crops), MASK_CHUNK)])
+    return _mask_chunk(crops, bg_crops, cfg)
+
+
+def _mask_chunk(crops: np.ndarray, bg_crops: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
     # Written for speed (training masks tens of thousands of crops): channel sums as
     # integers, medians from a histogram and channel maxima pairwise give the same float32
-    # values as the plain numpy reductions, four times faster.
-    f = crop.astype(np.float32)
-    b = bg_crop.astype(np.float32)
-    gain = float((_median_brightness(crop) + np.float32(1.0))
-                 / max(_median_brightness(bg_crop) + np.float32(1.0), 1.0))
-    d = np.abs(f - gain * b)
+    # values as the plain numpy reductions, four times faster; a few crops at once, faster
+    # again (benchmarks/bench_mask_crop.py).
+    f = crops.astype(np.float32)
+    b = bg_crops.astype(np.float32)
+    gain = (_median_brightness(crops) + np.float32(1.0)) / np.maximum(
+        _median_brightness(bg_crops) + np.float32(1.0), np.float32(1.0))
+    d = np.abs(f - gain[:, None, None, None] * b)
     diff = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2])
     m = np.clip((diff - cfg.mask_lo) / max(cfg.mask_hi - cfg.mask_lo, 1e-3), 0.0, 1.0)
-    m = cv2.dilate(m, _DILATE_3x3)[..., None]
+    for k in range(len(m)):
+        m[k] = cv2.dilate(m[k], _DILATE_3x3)
+    m = np.repeat(m[..., None], 3, axis=-1)  # the channels' own copy: a fast elementwise pass
     return (f * m + 128.0 * (1.0 - m)).astype(np.uint8)
 
 
@@ -284,14 +302,23 @@ def mask_crop_plain(crop: np.ndarray, bg_crop: np.ndarray, cfg: DetectorConfig) 
     return (f * m + 128.0 * (1.0 - m)).astype(np.uint8)
 
 
-def _median_brightness(image: np.ndarray) -> np.float32:
-    """``np.median`` of a uint8 (h, w, 3) image's channel sums, exactly, from their histogram
-    (the mean of the two middle values for an even count, as numpy takes it)."""
-    sums = image[..., 0].astype(np.uint16) + image[..., 1] + image[..., 2]
-    cum = np.cumsum(np.bincount(sums.ravel()))
-    n = sums.size
-    lo, hi = np.searchsorted(cum, [(n - 1) // 2 + 1, n // 2 + 1])
-    return np.float32((int(lo) + int(hi)) / 2)
+def _median_brightness(images: np.ndarray) -> np.ndarray:
+    """``np.median`` of each uint8 (h, w, 3) image's channel sums in a batch (B, h, w, 3),
+    exactly, as float32 (B,): from their histograms (one bincount for the batch, each
+    image's sums offset into bins of its own), the mean of the two middle values for an
+    even count, as numpy takes it."""
+    bins = 3 * 255 + 1
+    sums = images[..., 0].astype(np.int32) + images[..., 1] + images[..., 2]
+    count = len(sums)
+    sums = sums.reshape(count, -1)
+    n = sums.shape[1]
+    hist = np.bincount((sums + bins * np.arange(count)[:, None]).ravel(),
+                       minlength=bins * count).reshape(count, bins)
+    cum = np.cumsum(hist, axis=1)
+    # The k-th smallest (1-based) is the first bin whose cumulative count reaches k.
+    lo = (cum < (n - 1) // 2 + 1).sum(axis=1)
+    hi = (cum < n // 2 + 1).sum(axis=1)
+    return ((lo + hi) / 2).astype(np.float32)
 
 
 def background_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,

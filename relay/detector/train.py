@@ -32,12 +32,15 @@ set is whole straight runs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import itertools
 import math
+import queue
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,8 +70,8 @@ from relay.detector.model import (
     decode_heading,
     downscale,
     mask_crop,
+    mask_crops,
     orientation_crop,
-    refiner_crop,
     save_checkpoint,
     to_tensor,
 )
@@ -97,7 +100,9 @@ class TrainSettings:
     val_fraction: float = 0.15
     patch: int = 80  # px of the downscaled frame per PositionNet training sample
     neg_share: float = 0.3  # share of position/refiner samples without the robot
-    threads: int = 0  # torch threads; 0 = every core (parallel installs share them out)
+    threads: int = 0  # cores of this install; 0 = every core (parallel installs share them
+    # out). With two or more, its work runs two ways at once (side_by_side), torch on half
+    # of them: the networks are the same on one core and on two
     orient_rotate_deg: float = 45.0  # orientation crops turned by up to this (deg)
     paste_frames: int = 300  # synthetic position frames: spin robots pasted elsewhere
     # Orientation crops squashed vertically by up to exp(+-orient_squash) (label squashed
@@ -119,13 +124,29 @@ class TrainSettings:
 
 
 def torch_threads(threads: int, share: int = 1) -> int:
-    """The torch threads for ``threads`` (0: every core, divided among ``share`` installs
-    running side by side)."""
+    """The cores for ``threads`` (0: every core, divided among ``share`` installs running
+    side by side)."""
     if threads > 0:
         return threads
     import os
 
     return max(1, (os.cpu_count() or 1) // max(1, share))
+
+
+def side_by_side(threads: int) -> bool:
+    """Whether an install with ``threads`` cores (0: every core) runs its work two ways at
+    once: the position net and the refiner trained at the same time, each batch built on a
+    thread of its own while the step before it trains. Both use half the cores each."""
+    return torch_threads(threads) >= 2
+
+
+def task_threads(threads: int) -> int:
+    """torch's threads for one piece of an install's work: half its cores when it runs its
+    work side by side (:func:`side_by_side`), else all (one). On two cores, then, every
+    network trains and detects on one torch thread, as in an install on one core: the
+    install is the same, bit for bit, on one core or two."""
+    cores = torch_threads(threads)
+    return max(1, cores // 2) if side_by_side(threads) else cores
 
 
 def print_progress(stage: str, step: int, total: int, info: dict[str, float]) -> None:
@@ -160,14 +181,26 @@ def photometric(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     bright = rng.uniform(-25, 25, (b, 1, 1, 1)).astype(np.float32)
     gain = rng.uniform(0.92, 1.08, (b, 1, 1, 3)).astype(np.float32)
     sigma = rng.uniform(0, 5, b).astype(np.float32)
-    # ((y - mean) * contrast + mean + bright) * gain, in two passes
-    y *= contrast * gain
-    y += (mean * (1 - contrast) + bright) * gain
+    # ((y - mean) * contrast + mean + bright) * gain, in two passes, each with its
+    # per-sample (1, 1, 3) factors laid out along a whole row: numpy broadcasts a length-3
+    # last axis element by element, four times slower (the same float32 products).
+    h, w = y.shape[1:3]
+    rows = y.reshape(b, h, w * 3)
+    rows *= _along_row(contrast * gain, w)
+    rows += _along_row((mean * (1 - contrast) + bright) * gain, w)
     n = y[0].size
     bank = _noise_bank(max(1 << 22, 8 * n))
     for k, start in enumerate(rng.integers(0, bank.size - n, b)):
         y[k] += bank[start:start + n].reshape(y.shape[1:]) * sigma[k]
     return np.clip(y, 0, 255, out=y)
+
+
+def _along_row(per_channel: np.ndarray, width: int) -> np.ndarray:
+    """(B, 1, 1, 3) or (B, 1, 1, 1) factors -> (B, 1, width * 3), as they fall on a row of
+    (B, H, width, 3) images."""
+    b = per_channel.shape[0]
+    return np.ascontiguousarray(np.broadcast_to(per_channel, (b, 1, width, 3))).reshape(
+        b, 1, width * 3)
 
 
 def _to_input(y: np.ndarray) -> torch.Tensor:
@@ -546,6 +579,104 @@ def focal_loss(logit: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pos_l.sum() + neg_l.sum()) / pos.sum().clamp(min=1.0)
 
 
+class Cancelled(RuntimeError):
+    """A training loop stopped because the work beside it failed or was interrupted."""
+
+
+class _CpuShares:
+    """This process's CPU time, shared out among the training loops running at the same
+    time: each loop's budget (:class:`_Loop`) counts its share, so a net trained beside
+    another (:func:`train_position_and_refiner`) gets the CPU time it gets alone, and the
+    batch builders' threads count for the loops they serve."""
+
+    def __init__(self, clock: Callable[[], float] = time.process_time) -> None:
+        self.clock = clock
+        self.lock = threading.Lock()
+        self.running: dict[int, float] = {}  # loop -> its CPU s so far
+        self.last = clock()
+        self.ids = itertools.count()
+
+    def _advance(self) -> None:
+        now = self.clock()
+        if self.running:
+            part = (now - self.last) / len(self.running)
+            for k in self.running:
+                self.running[k] += part
+        self.last = now
+
+    @contextlib.contextmanager
+    def share(self) -> Iterator[Callable[[], float]]:
+        """A loop's CPU clock (s since it started) while the ``with`` block runs."""
+        with self.lock:
+            self._advance()
+            key = next(self.ids)
+            self.running[key] = 0.0
+
+        def used() -> float:
+            with self.lock:
+                self._advance()
+                return self.running[key]
+
+        try:
+            yield used
+        finally:
+            with self.lock:
+                self._advance()
+                del self.running[key]
+
+
+_CPU = _CpuShares()
+
+
+class _Batches:
+    """``make(step)`` for steps 1..n, in order; made one step ahead on a thread of its own
+    when ``ahead`` (numpy, OpenCV and torch let go of the interpreter in their heavy parts,
+    so the batch is built while the step before it trains), else when asked for. The same
+    batches either way: only this class calls ``make``, in step order. Use as a context
+    manager: leaving stops the thread (early stopping, an error, an interrupt)."""
+
+    def __init__(self, make: Callable[[int], Any], n: int, ahead: bool) -> None:
+        self.make, self.n, self.ahead = make, n, ahead
+        self.queue: queue.Queue[tuple[int, Any, BaseException | None]] = queue.Queue(1)
+        self.stop = threading.Event()
+        self.thread: threading.Thread | None = None
+
+    def __enter__(self) -> _Batches:
+        if self.ahead:
+            self.thread = threading.Thread(target=self._fill, name="batches", daemon=True)
+            self.thread.start()
+        return self
+
+    def _fill(self) -> None:
+        for step in range(1, self.n + 1):
+            try:
+                item: tuple[int, Any, BaseException | None] = (step, self.make(step), None)
+            except BaseException as exc:  # handed to the loop, which raises it
+                item = (step, None, exc)
+            while not self.stop.is_set():
+                try:
+                    self.queue.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if self.stop.is_set() or item[2] is not None:
+                return
+
+    def get(self, step: int) -> Any:
+        if self.thread is None:
+            return self.make(step)
+        got, batch, exc = self.queue.get()
+        if exc is not None:
+            raise exc
+        assert got == step, (got, step)
+        return batch
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join()
+
+
 class _Loop:
     """Steps, evaluation, early stopping and time budget for one model.
 
@@ -559,28 +690,41 @@ class _Loop:
     """
 
     def __init__(self, name: str, params: Any, s: TrainSettings, cb: Callback | None,
-                 ema: float = 0.0):
+                 ema: float = 0.0, cancel: threading.Event | None = None):
         self.name, self.s, self.cb = name, s, cb or print_progress
+        self.cancel = cancel  # set: stop with Cancelled at the next step
         self.opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay)
         self.ema = ema  # decay of the weight average evaluated and kept (0: none)
         self.t0 = time.perf_counter()
-        self.cpu0 = time.process_time()
 
-    def run(self, module: torch.nn.Module, step_fn: Callable[[int], torch.Tensor],
-            eval_fn: Callable[[], dict[str, float]], key: str) -> dict[str, float]:
+    def run(self, module: torch.nn.Module, batch_fn: Callable[[int], Any],
+            loss_fn: Callable[[Any], torch.Tensor], eval_fn: Callable[[], dict[str, float]],
+            key: str) -> dict[str, float]:
+        """Train ``module`` on ``loss_fn(batch_fn(step))`` for steps 1, 2, ...: the batches
+        are made in step order, on a thread of their own when the install runs its work
+        side by side (:func:`side_by_side`), so the same batches either way."""
+        module.to(memory_format=torch.channels_last)  # as _to_input's batches
+        average = _WeightAverage(module, self.ema) if self.ema > 0 else None
+        with _CPU.share() as cpu, _Batches(batch_fn, self.s.max_steps,
+                                           side_by_side(self.s.threads)) as batches:
+            return self._steps(module, batches, loss_fn, eval_fn, key, average, cpu)
+
+    def _steps(self, module: torch.nn.Module, batches: _Batches,
+               loss_fn: Callable[[Any], torch.Tensor], eval_fn: Callable[[], dict[str, float]],
+               key: str, average: _WeightAverage | None, cpu: Callable[[], float]
+               ) -> dict[str, float]:
         s = self.s
         best, best_state, bad, info = math.inf, None, 0, {}
         step = 0
-        module.to(memory_format=torch.channels_last)  # as _to_input's batches
-        average = _WeightAverage(module, self.ema) if self.ema > 0 else None
         for step in range(1, s.max_steps + 1):
-            frac = min(1.0, max(step / s.max_steps,
-                                (time.process_time() - self.cpu0) / s.max_seconds))
+            if self.cancel is not None and self.cancel.is_set():
+                raise Cancelled(f"{self.name}: cancelled at step {step}")
+            frac = min(1.0, max(step / s.max_steps, cpu() / s.max_seconds))
             for g in self.opt.param_groups:
                 g["lr"] = s.lr * min(1.0, step / s.warmup_steps) * (
                     0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
             module.train()
-            loss = step_fn(step)
+            loss = loss_fn(batches.get(step))
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             self.opt.step()
@@ -608,7 +752,7 @@ class _Loop:
         module.to(memory_format=torch.contiguous_format)  # what inference and saving expect
         return {f"{self.name}_best_{key}": best, f"{self.name}_steps": step,
                 f"{self.name}_s": round(time.perf_counter() - self.t0, 1),
-                f"{self.name}_cpu_s": round(time.process_time() - self.cpu0, 1)}
+                f"{self.name}_cpu_s": round(cpu(), 1)}
 
 
 class _WeightAverage:
@@ -716,27 +860,31 @@ def _position_loss(out: torch.Tensor, heat: torch.Tensor, reg: torch.Tensor,
 
 
 def train_position(model: DetectorModel, data: PositionData, s: TrainSettings,
-                   cb: Callback | None = None) -> dict[str, float]:
-    """Train model.position on spin + negative frames; metrics on held-out frames."""
+                   cb: Callback | None = None,
+                   cancel: threading.Event | None = None) -> dict[str, float]:
+    """Train model.position on spin + negative frames; metrics on held-out frames. Raises
+    :class:`Cancelled` at the next step once ``cancel`` is set."""
     cfg = model.cfg
     rng = np.random.default_rng([s.seed, 21])
-    torch.manual_seed(s.seed)
     small = [downscale(f, cfg) for f in data.frames]
     pos = np.nonzero(~data.val & np.isfinite(data.centers[:, 0]))[0]
     neg = np.nonzero(~data.val & ~np.isfinite(data.centers[:, 0]))[0]
     val = np.nonzero(data.val)[0]
 
-    def step_fn(_step: int) -> torch.Tensor:
+    def batch_fn(_step: int) -> tuple[torch.Tensor, ...]:
         nn_ = round(s.batch * s.neg_share) if neg.size else 0
         idx = np.r_[rng.choice(pos, s.batch - nn_), rng.choice(neg, nn_) if nn_ else []]
-        x, h, r, m = _position_batch(data, idx.astype(int), cfg, s.patch, rng, small, True)
+        return _position_batch(data, idx.astype(int), cfg, s.patch, rng, small, True)
+
+    def loss_fn(batch: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        x, h, r, m = batch
         return _position_loss(model.position(x), h, r, m)
 
     def eval_fn() -> dict[str, float]:
         return evaluate_position(model, data, val, small)
 
-    return _Loop("position", model.position.parameters(), s, cb).run(
-        model.position, step_fn, eval_fn, "val_score")
+    return _Loop("position", model.position.parameters(), s, cb, cancel=cancel).run(
+        model.position, batch_fn, loss_fn, eval_fn, "val_score")
 
 
 def evaluate_position(model: DetectorModel, data: PositionData, idx: np.ndarray,
@@ -776,6 +924,9 @@ def _refiner_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig,
     The crops are masked by ``background`` (the empty scene) when the config says so."""
     n = cfg.crop
     imgs = np.empty((len(idx), n, n, 3), np.uint8)
+    masked = cfg.refine_mask and background is not None
+    bgs = np.empty_like(imgs) if masked else None  # the empty scene's crops, for the mask
+    flips = np.zeros(len(idx), bool)
     tgt = np.zeros((len(idx), 6), np.float32)
     obj = np.zeros(len(idx), np.float32)
     ref_boxes = data.boxes[np.isfinite(data.boxes[:, 0])]
@@ -799,11 +950,11 @@ def _refiner_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig,
                 cu, cv_ = rng.uniform(0, f.shape[1]), rng.uniform(0, f.shape[0])
                 if not has or np.hypot(cu - data.centers[i, 0], cv_ - data.centers[i, 1]) > side:
                     break
-        crop = refiner_crop(f, background, cu, cv_, side, cfg)
-        flip = augment and rng.random() < 0.5
-        if flip:
-            crop = crop[:, ::-1]
-        imgs[b] = crop
+        # As refiner_crop, masked below for the whole batch at once.
+        imgs[b] = crop_square(f, cu, cv_, side, n)
+        if bgs is not None:
+            bgs[b] = crop_square(background, cu, cv_, side, n)
+        flip = flips[b] = augment and rng.random() < 0.5
         if has and not far:
             c = (data.centers[i] - (cu, cv_)) / side
             bx = (box - (cu, cv_, cu, cv_)) / side
@@ -813,6 +964,9 @@ def _refiner_batch(data: PositionData, idx: np.ndarray, cfg: DetectorConfig,
             tgt[b] = np.r_[c, bx]
             # Objectness: the robot centre is well inside the crop.
             obj[b] = float(np.abs(c).max() < 0.3)
+    if bgs is not None:
+        imgs = mask_crops(imgs, bgs, cfg)
+    imgs[flips] = imgs[flips, :, ::-1]  # the mirrored samples (masking first, as before)
     x = photometric(imgs, rng) if augment else imgs.astype(np.float32)
     return _to_input(x), torch.from_numpy(tgt), torch.from_numpy(obj)
 
@@ -827,17 +981,17 @@ def _refiner_loss(out: torch.Tensor, tgt: torch.Tensor, obj: torch.Tensor) -> to
 
 
 def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
-                  cb: Callback | None = None) -> dict[str, float]:
+                  cb: Callback | None = None,
+                  cancel: threading.Event | None = None) -> dict[str, float]:
     """Train model.refiner on crops from spin and negative frames (masked by the model's
     background when the config says so: set it first), for ``s.refiner_steps`` steps
-    (``s.max_steps`` when 0)."""
+    (``s.max_steps`` when 0). ``cancel``: as :func:`train_position`."""
     s = dataclasses.replace(s, max_steps=s.steps_of("refiner"), refiner_steps=0)
     cfg = model.cfg
     bg = model.known_background()
     if cfg.refine_mask and bg is None:
         raise ValueError("train_refiner: refine_mask needs the model's background set first")
     rng = np.random.default_rng([s.seed, 31])
-    torch.manual_seed(s.seed + 1)
     tr = np.nonzero(~data.val)[0]
     vrng = np.random.default_rng([s.seed, 32])
     val = np.nonzero(data.val)[0]
@@ -845,9 +999,11 @@ def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
     vx, vt, vo = _refiner_batch(data, val, cfg, vrng, augment=True, jitter=0.08,
                                 background=bg)
 
-    def step_fn(_step: int) -> torch.Tensor:
-        x, t, o = _refiner_batch(data, rng.choice(tr, s.batch), cfg, rng, True,
-                                 background=bg)
+    def batch_fn(_step: int) -> tuple[torch.Tensor, ...]:
+        return _refiner_batch(data, rng.choice(tr, s.batch), cfg, rng, True, background=bg)
+
+    def loss_fn(batch: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        x, t, o = batch
         return _refiner_loss(model.refiner(x), t, o)
 
     def eval_fn() -> dict[str, float]:
@@ -860,8 +1016,87 @@ def train_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
         wrong = float((p != pos).float().mean())
         return {"val_center_px": med, "val_obj_wrong": wrong, "val_score": med + 20 * wrong}
 
-    return _Loop("refiner", model.refiner.parameters(), s, cb).run(
-        model.refiner, step_fn, eval_fn, "val_score")
+    return _Loop("refiner", model.refiner.parameters(), s, cb, cancel=cancel).run(
+        model.refiner, batch_fn, loss_fn, eval_fn, "val_score")
+
+
+class _JointProgress:
+    """The progress of trainings running at once as one stage (``"position + refiner"``):
+    a progress bar shows one stage at a time. Their evaluations' figures are prefixed by
+    the net's name."""
+
+    def __init__(self, cb: Callback, totals: dict[str, int]) -> None:
+        self.cb, self.totals = cb, dict(totals)
+        self.done = dict.fromkeys(totals, 0)
+        self.stage = " + ".join(totals)
+        self.lock = threading.Lock()
+        self._report({})
+
+    def _report(self, info: dict[str, float]) -> None:
+        self.cb(self.stage, sum(self.done.values()), sum(self.totals.values()), info)
+
+    def of(self, name: str) -> Callback:
+        def report(_stage: str, step: int, total: int, info: dict[str, float]) -> None:
+            with self.lock:
+                self.totals[name], self.done[name] = total, step
+                self._report({f"{name}_{k}": v for k, v in info.items() if k != "loss"})
+        return report
+
+    def finish(self, name: str) -> None:
+        """``name`` ended (early stopping ends it before its last step)."""
+        with self.lock:
+            self.done[name] = self.totals[name]
+
+    def complete(self) -> None:
+        with self.lock:
+            self._report({})
+
+
+def train_position_and_refiner(model: DetectorModel, data: PositionData, s: TrainSettings,
+                               cb: Callback | None = None) -> dict[str, float]:
+    """:func:`train_position` and :func:`train_refiner`; at the same time, the refiner on a
+    thread of its own, when the install runs its work side by side (:func:`side_by_side`;
+    torch's threads set to :func:`task_threads` by the caller). The refiner learns from the
+    labelled boxes, not from the position net, and the two nets share no weights, so the
+    nets are the same either way. An error or interrupt in one stops the other (at its
+    next step) and is raised. Progress: stages ``position`` then ``refiner``, or one stage
+    ``position + refiner`` (:class:`_JointProgress`)."""
+    cb = cb or print_progress
+    totals = {"position": s.max_steps, "refiner": s.steps_of("refiner")}
+    if not side_by_side(s.threads):
+        cb("position", 0, totals["position"], {})
+        out = train_position(model, data, s, cb)
+        cb("refiner", 0, totals["refiner"], {})
+        return {**out, **train_refiner(model, data, s, cb)}
+    joint = _JointProgress(cb, totals)
+    cancel = threading.Event()
+    refined: list[dict[str, float] | BaseException] = []
+
+    def refine() -> None:
+        try:
+            refined.append(train_refiner(model, data, s, joint.of("refiner"), cancel))
+        except BaseException as exc:
+            refined.append(exc)
+            cancel.set()
+        finally:
+            joint.finish("refiner")
+
+    thread = threading.Thread(target=refine, name="refiner", daemon=True)
+    thread.start()
+    try:
+        out = train_position(model, data, s, joint.of("position"), cancel)
+        joint.finish("position")
+    except Cancelled:
+        out = {}  # the refiner failed: its error is raised below
+    except BaseException:
+        cancel.set()
+        raise
+    finally:
+        thread.join()
+    if isinstance(refined[0], BaseException):
+        raise refined[0]
+    joint.complete()
+    return {**out, **refined[0]}
 
 
 def _sides(data: PositionData, idx: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
@@ -1018,15 +1253,19 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
         if restart:
             _reinit(model.orientation)
 
-        def step_fn(_step: int, rng: np.random.Generator = rng) -> torch.Tensor:
-            x, a = _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
+        def batch_fn(_step: int, rng: np.random.Generator = rng
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+            return _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
                                  math.radians(s.orient_rotate_deg), s.orient_squash,
                                  s.orient_blur)
+
+        def loss_fn(batch: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+            x, a = batch
             return _orient_loss(model.orientation(x), a, cfg.n_bins)
 
         out = _Loop("orientation", model.orientation.parameters(), s, cb,
                     ema=s.orient_ema).run(
-            model.orientation, step_fn, eval_fn, "val_score")
+            model.orientation, batch_fn, loss_fn, eval_fn, "val_score")
         model.orientation.eval()
         with torch.no_grad():
             med = eval_fn()["val_heading_med_deg"]
@@ -1127,7 +1366,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     checkpoint, for one camera. Returns the summary (also stored in the checkpoint)."""
     collect = collect or CollectSettings()
     train = train or TrainSettings()
-    torch.set_num_threads(torch_threads(train.threads))
+    torch.set_num_threads(task_threads(train.threads))
     spec = world.scenario.camera(cam)
     cfg = cfg or DetectorConfig(frame_w=spec.width, frame_h=spec.height_px)
     root = Path(root)
@@ -1142,12 +1381,11 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     background = background_image(root)
     model.set_background(background)
     pdata = position_data(root, train.val_fraction, train.paste_frames, train.seed)
-    metrics: dict[str, Any] = {}
-    metrics.update(train_position(model, pdata, train, cb))
-    metrics.update(train_refiner(model, pdata, train, cb))
+    metrics: dict[str, Any] = train_position_and_refiner(model, pdata, train, cb)
     del pdata
     det = Detector(model, cam)
-    summary.update(collect_walk(world, cam, root, det, collect))
+    summary.update(collect_walk(world, cam, root, det, collect,
+                                ahead=side_by_side(train.threads)))
     log(f"camera {cam}: walk of {collect.walk_frames} frames in {summary['walk_s']} s")
     odata = orient_data(root, train.val_fraction, background)
     summary["heading_labels"] = len(odata.heading)
@@ -1159,6 +1397,7 @@ def install_camera(world: Any, cam: str, root: Path, checkpoint: Path,
     return {**summary, **metrics}
 
 
-__all__ = ["REFINE_OUT", "TrainSettings", "calibrate_min_score", "install_camera",
-           "orient_data", "position_data", "train_orientation", "train_orientation_stages",
-           "train_position", "train_refiner"]
+__all__ = ["REFINE_OUT", "Cancelled", "TrainSettings", "calibrate_min_score",
+           "install_camera", "orient_data", "position_data", "side_by_side", "task_threads",
+           "train_orientation", "train_orientation_stages", "train_position",
+           "train_position_and_refiner", "train_refiner"]

@@ -55,3 +55,25 @@ def test_ray_grid_matches_pixel_rays():
     ref = cam.pixel_rays(np.array([-5.0, 19.0]), np.array([10.0, 29.0]))
     assert np.allclose(grid[0, 0], ref[0], atol=1e-6)
     assert np.allclose(grid[-1, -1], ref[1], atol=1e-6)
+
+
+def test_ray_grid_cut_from_the_cached_image_rays_is_the_rectangles_own():
+    """The rays cut from the cache are the rectangle's computed alone, bit for bit (inside
+    the image, across its edges, beyond the cached margin), and the cache is not handed
+    out: changing a returned grid changes no later one."""
+    from edge.sim.geometry import RAY_GRID_MARGIN
+
+    cam = _cam(0.3, 0.5, 0.1)
+    m = RAY_GRID_MARGIN
+    rng = np.random.default_rng(3)
+    boxes = [(0, 0, cam.width, cam.height), (-m, -m, 5, 7), (cam.width - 3, 10, cam.width + m,
+             40), (-m - 1, 0, 10, 10), (100, 100, 100, 120)]
+    for _ in range(30):
+        u0, v0 = rng.integers(-m, cam.width, 2)
+        boxes.append((int(u0), int(v0), int(u0 + rng.integers(0, 90)),
+                      int(v0 + rng.integers(0, 90))))
+    for u0, v0, u1, v1 in boxes:
+        got = cam.ray_grid(u0, v0, u1, v1)
+        np.testing.assert_array_equal(got, cam._ray_grid(u0, v0, u1, v1))
+        got[:] = 0.0
+    assert cam.ray_grid(0, 0, 4, 4).any()
