@@ -11,7 +11,8 @@ Usage::
 Per camera: the whole install (spins, negatives, training, walks, orientation training;
 wall time printed), then evaluation on held-out frames from new random trajectories in a
 world with another seed (new sensor noise), driven with ground truth (the scorer, not the
-system). Frames go through JPEG at the scenario's quality, as over the network.
+system). Frames go through JPEG at the scenario's quality, as over the network. The
+detector runs as the operator runs it, with its empty-scene gate (``--empty-scene-levels``).
 
 Columns: centre error median / p95 (px, full resolution, frames where the robot is fully
 visible and detected); heading error median / p95 (deg, same frames while the robot moves
@@ -52,11 +53,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
+from operators.detector import EMPTY_SCENE_LEVELS
 from relay.detector.collect import CollectSettings, jpeg_roundtrip, out_of_view_positions
 from relay.detector.labels import wrap_angle
 from relay.detector.model import Detector, load_checkpoint
 from relay.detector.track import HeadingTrack, HeadingTrackSettings
-from relay.detector.train import TrainSettings, install_camera
+from relay.detector.train import TrainSettings, install_camera, task_threads
 
 FULLY_VISIBLE = 0.99  # visible_fraction for "fully visible"
 
@@ -111,6 +113,10 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
     full = missed = negs = false = 0
     visible = []  # per fully visible frame: (true box height px, true centre row px, missed, score)
     last_traj = None
+    # Every measurement the track was fed, in order, for replays with other track settings
+    # (benchmarks/eval_track.py): stamp, heading, opposite mass, centre, and the true
+    # heading where the frame is scored (moving, fully visible), else NaN.
+    fed: list[tuple[float, ...]] = []
     for traj, frame, t, speed in eval_frames(world, cam, n_pos, n_neg, seed):
         stamp += period if traj == last_traj else TRAJECTORY_GAP_S
         last_traj = traj
@@ -124,6 +130,10 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
             step = tracker.update(stamp, o.heading, mass, o.center)
             tracked, action = step.heading, step.action
             flip_tracked = flip_tracker.update(stamp, o.heading, mass).heading
+            scored = (t is not None and t.visible_fraction >= FULLY_VISIBLE and speed >= 0.05
+                      and t.heading_img is not None)
+            fed.append((stamp, o.heading, math.nan if mass is None else mass, *o.center,
+                        t.heading_img if scored else math.nan, o.bbox[3] - o.bbox[1]))
         if t is None:
             negs += 1
             false += o.seen
@@ -152,7 +162,8 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
             "f_med": float(np.median(fh)), "f_p95": float(np.percentile(fh, 95)),
             "missed": 100 * missed / max(full, 1), "false": 100 * false / max(negs, 1),
             "ms": 1000 * float(np.median(times)), "cpu_ms": 1000 * float(np.median(cpu_times)),
-            "n_full": full, "n_neg": negs, "heading_rows": rows, "visible_rows": visible}
+            "n_full": full, "n_neg": negs, "heading_rows": rows, "visible_rows": visible,
+            "track_feed": np.array(fed, np.float64).reshape(-1, 7)}
 
 
 def miss_report(cam: str, visible: list[tuple]) -> str:
@@ -237,7 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="default", help="shipped name or json5 path")
     ap.add_argument("--cameras", nargs="*", help="camera ids (default: all)")
     ap.add_argument("--out", type=Path, help="dataset/checkpoint dir (default: a temp dir)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads for training")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="cores for the install (0: every core; one or two give the same "
+                         "networks, see relay.detector.train.task_threads)")
     # 1600 frames are ~40-60 trajectories: at 400 (~10-15) the p95 heading error is set by
     # one or two trajectories, and two evaluation seeds differed by up to a factor of two.
     ap.add_argument("--n-eval", type=int, default=1600, help="frames with the robot per camera")
@@ -254,6 +267,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="evaluate the checkpoints already in --out (no install)")
     ap.add_argument("--heading-report", action="store_true",
                     help="where the heading errors are (flips by box size and image row)")
+    ap.add_argument("--empty-scene-levels", type=float, default=EMPTY_SCENE_LEVELS,
+                    help="the detector's empty-scene gate, as the operator runs it (grey "
+                         "levels; 0: off)")
+    ap.add_argument("--dump-track", type=Path, metavar="DIR",
+                    help="write what each camera's heading track was fed to DIR/<cam>.npz "
+                         "(replay it with other settings: benchmarks/eval_track.py)")
     a = ap.parse_args(argv)
     if a.reuse and not a.out:
         ap.error("--reuse needs --out DIR holding cam_<C>.pt checkpoints")
@@ -285,14 +304,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"camera {cam}: install {wall:.1f} s wall (walk center err median "
               f"{walk_err:.2f} px, {summ['heading_labels']} heading labels, "
               f"{summ['walk_missed_fully_visible']} walk frames missed)", flush=True)
-        det = Detector.load(ckpt)
+        ck = load_checkpoint(ckpt)
+        det = Detector(ck.model, ck.camera_id, ck.version,
+                       empty_scene_levels=a.empty_scene_levels)
         torch.set_num_threads(1)
         r = evaluate(det, World(sc, seed=sc.seed + 1000), cam, a.n_eval, a.n_neg,
                      seed=a.eval_seed)
+        if a.dump_track:
+            a.dump_track.mkdir(parents=True, exist_ok=True)
+            np.savez(a.dump_track / f"{cam}.npz", feed=r["track_feed"],
+                     fps=world.scenario.camera(cam).fps)
         if a.heading_report:
             print(heading_report(cam, r["heading_rows"], det.cfg.frame_h), flush=True)
             print(miss_report(cam, r["visible_rows"]), flush=True)
-        torch.set_num_threads(a.threads)
+        torch.set_num_threads(task_threads(a.threads))
         r.update(install_s=wall, cpu_s=cpu,
                  lab_med=summ.get("walk_label_err_median_deg", math.nan),
                  lab_p95=summ.get("walk_label_err_p95_deg", math.nan))

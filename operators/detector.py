@@ -58,6 +58,8 @@ from relay.detector.track import HeadingTrack, HeadingTrackSettings
 from relay.keys import check_name
 from relay.messages import Detection, Frame
 
+EMPTY_SCENE_LEVELS = 30.0  # grey levels: see Detector.is_empty_scene
+
 
 @dataclass(frozen=True)
 class DetectorOperatorSettings:
@@ -75,6 +77,10 @@ class DetectorOperatorSettings:
     heading_track_gap_s: float = setting(
         HeadingTrackSettings().max_gap_s,
         "a camera's heading track restarts after the robot was unseen this long (s)")
+    empty_scene_levels: float = setting(
+        EMPTY_SCENE_LEVELS, "a frame differing from the camera's empty scene by less than "
+                            "this everywhere (grey levels, exposure matched) is 'not seen' "
+                            "without running the networks; 0 runs them on every frame")
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -91,6 +97,7 @@ class DetectorOperatorSettings:
         if isinstance(self.threads, bool) or not 1 <= self.threads <= 256:
             raise ValueError(f"threads must be in 1..256, got {self.threads}")
         require_finite(self, "error_log_period_s", above=0, unit=" s")
+        require_finite(self, "empty_scene_levels", at_least=0)
         self.track_settings()  # checks the track's settings
 
     def track_settings(self) -> HeadingTrackSettings:
@@ -208,7 +215,8 @@ class DetectorOperator:
             entry.problem = f"the checkpoint is for camera {ck.camera_id!r}"
             return entry
         entry.problem = ""
-        entry.detector = Detector(ck.model, ck.camera_id, ck.version)
+        entry.detector = Detector(ck.model, ck.camera_id, ck.version,
+                                  empty_scene_levels=self.settings.empty_scene_levels)
         entry.with_heading = heading_trained(ck.data_summary)
         entry.track = (HeadingTrack(self.settings.track_settings())
                        if self.settings.heading_track else None)

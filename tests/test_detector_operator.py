@@ -367,3 +367,58 @@ def test_heading_track_settings_are_flags_and_validated():
     assert (s.track_settings().max_turn_rate, s.track_settings().max_gap_s) == (2.0, 0.5)
     with pytest.raises(ValueError, match="max_turn_rate"):
         config.load(DetectorOperatorSettings, max_turn_rate=-1.0)
+
+
+def _scene(seed: int) -> np.ndarray:
+    """A smooth empty scene (gradients and a few soft-edged rectangles): at this small size
+    the position net sees it at full resolution, where JPEG's colour subsampling would put
+    tens of grey levels of error on sharp colour edges (a camera's frame, downscaled for
+    the position net, averages them away)."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W]
+    img = np.stack([60 + 0.5 * u, 80 + 0.4 * v, 120 + 0.2 * (u + v)], -1)
+    for _ in range(4):
+        x, y = rng.integers(0, W - 30), rng.integers(0, H - 30)
+        img[y:y + 25, x:x + 25] = rng.integers(30, 220, 3)
+    return cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (5, 5), 2.0)
+
+
+def _jpeg_frame(img: np.ndarray, seq: int) -> m.Frame:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    return m.Frame("7", seq, seq, W, H, buf.tobytes())
+
+
+def test_frames_of_the_empty_scene_are_not_seen_without_running_the_networks(tmp_path):
+    """With the empty scene in the checkpoint, a frame of that scene (sensor noise, another
+    exposure, JPEG) is 'not seen' and its networks do not run; a frame with something in
+    it runs them (this model sees a robot in every frame it looks at); 0 turns the gate
+    off, and a negative threshold is refused."""
+    empty = _scene(1)
+    model = make_model()
+    model.set_background(empty)
+    save_checkpoint(tmp_path / "7.pt", model, CFG, "7", {}, {})
+    rng = np.random.default_rng(4)
+    noisy = np.clip(empty * 1.06 + rng.normal(0, 2.0, empty.shape), 0, 255).astype(np.uint8)
+    with_robot = noisy.copy()
+    with_robot[50:64, 70:84] = (20, 20, 30)  # a dark robot of 14 px: 3 px at 1/4 scale
+    h = harness(tmp_path)
+    [(_, det)] = h.send(K.frame("7"), _jpeg_frame(noisy, 1))
+    assert not det.seen and det.score == 0.0
+    entry = h.operator.models["7"]
+
+    def must_not_run(_x):
+        raise AssertionError("the position net ran on the empty scene")
+
+    position = entry.detector._position
+    entry.detector._position = must_not_run
+    [(_, det)] = h.send(K.frame("7"), _jpeg_frame(noisy, 2))
+    assert not det.seen
+    entry.detector._position = position
+    [(_, det)] = h.send(K.frame("7"), _jpeg_frame(with_robot, 3))
+    assert det.seen
+    off = harness(tmp_path, empty_scene_levels=0.0)
+    [(_, det)] = off.send(K.frame("7"), _jpeg_frame(noisy, 4))
+    assert det.seen
+    with pytest.raises(config.ConfigError, match="empty_scene_levels"):
+        config.load(DetectorOperatorSettings, empty_scene_levels=-1.0)

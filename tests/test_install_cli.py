@@ -59,6 +59,8 @@ def walk_on_truth(monkeypatch, scenario="default") -> list[World]:
     monkeypatch.setattr(install.Installer, "step_world", step_world)
     # The walk makes its detector right after its world: the newest is the walk's.
     monkeypatch.setattr(model, "Detector", lambda _model, cam: TruthDetector(worlds[-1], cam))
+    # The truth detector reads the world, which a walk rendering ahead moves on meanwhile.
+    monkeypatch.setattr(install, "side_by_side", lambda _threads: False)
     return worlds
 
 

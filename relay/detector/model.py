@@ -440,7 +440,9 @@ class Detector:
     model itself with ``optimize=False``): training the model further does not change it."""
 
     def __init__(self, model: DetectorModel, camera_id: str = "", version: str = "",
-                 optimize: bool = True):
+                 optimize: bool = True, empty_scene_levels: float = 0.0):
+        if not (math.isfinite(empty_scene_levels) and empty_scene_levels >= 0):
+            raise DetectorError(f"empty_scene_levels must be >= 0, got {empty_scene_levels}")
         self.model = model.eval()
         self.cfg = model.cfg
         self.optimize = optimize
@@ -456,6 +458,11 @@ class Detector:
         # Read once, not per frame (a scan of the whole image): the empty scene is set
         # before a detector is made from a model and does not change after.
         self.background = model.known_background()
+        # The empty-scene gate (see detect): the empty scene as the position net sees it.
+        self.empty_scene_levels = empty_scene_levels
+        self._empty_small: np.ndarray | None = None
+        if empty_scene_levels > 0 and self.background is not None:
+            self._empty_small = downscale(self.background, self.cfg)
 
     @classmethod
     def load(cls, path: str | Path) -> Detector:
@@ -471,7 +478,10 @@ class Detector:
         if frame.shape[:2] != (cfg.frame_h, cfg.frame_w):
             raise DetectorError(f"frame: {frame.shape[1]}x{frame.shape[0]} but the detector "
                                 f"was trained for {cfg.frame_w}x{cfg.frame_h}")
-        x = to_tensor(downscale(frame, cfg))[None]
+        small = downscale(frame, cfg)
+        if self._empty_small is not None and self.is_empty_scene(small):
+            return DetectorOutput(False, extra={"empty_scene": 1.0})
+        x = to_tensor(small)[None]
         peak, _c0, box0 = decode_position(self._position(self._input(x)), cfg)
         if peak < cfg.heat_threshold:
             return DetectorOutput(False, score=peak, extra={"peak": peak})
@@ -500,6 +510,27 @@ class Detector:
                               (float(center[0]), float(center[1])), heading,
                               float(min(max(score, 0.0), 1.0)),
                               {"peak": peak, "obj": obj, **extra})
+
+    def is_empty_scene(self, small: np.ndarray) -> bool:
+        """Whether a downscaled frame (the position net's input) is the empty scene: no
+        pixel differs from it by ``empty_scene_levels`` grey levels or more, after the
+        frame's exposure is matched to it (the ratio of median brightness, as
+        :func:`mask_crop`). A frame that passes is "not seen" without running the networks:
+        a camera the robot is not in costs a fifth to a seventh of its detection
+        (benchmarks/bench_empty_scene.py). The empty scenes of the default building's
+        cameras differ from it by at most 12 levels (sensor noise, JPEG, flicker), a frame
+        with the robot in view, even at the image edge, by 84 or more: the operator's
+        default of 30 keeps a wide margin both ways. Anything else
+        that differs from the empty scene (a person, moved furniture, a light switched on)
+        only opens the gate. False when the gate is off."""
+        empty = self._empty_small
+        if empty is None:
+            return False
+        pair = np.stack([small, empty])
+        med = _median_brightness(pair) + np.float32(1.0)
+        gain = med[0] / max(med[1], np.float32(1.0))
+        d = np.abs(small.astype(np.float32) - gain * empty.astype(np.float32))
+        return bool(d.max() < self.empty_scene_levels)
 
     def _input(self, x: torch.Tensor) -> torch.Tensor:
         return as_channels_last(x) if self.optimize else x

@@ -203,7 +203,8 @@ def test_each_robot_part_is_ray_cast_only_where_it_can_be_hit(default_world):
                 t, _top = _ray_cylinder(cam.center.astype(np.float32), rays, pcx, pcy, r,
                                         z0, z1)
                 hit = np.isfinite(t).reshape(hh, ww)
-                rows, cols = _part_window(cam, pcx, pcy, r, z0, z1, (u0, v0), (hh, ww))
+                rows, cols = _part_window(_projected_box(cam, pcx, pcy, r, z0, z1), (u0, v0),
+                                          (hh, ww))
                 outside = hit.copy()
                 outside[rows.start:rows.stop, cols.start:cols.stop] = False
                 assert not outside.any(), (cam_id, name, (x, y, th))
