@@ -311,16 +311,11 @@ def apply_overrides(base: T, items: list[str], flag: str) -> T:
 
 #: Training settings only the orientation step uses: a change to one retrains the orientation
 #: estimator, not the position detector.
-ORIENTATION_ONLY = ("orientation_steps", "orient_ema", "orient_balance")
+ORIENTATION_ONLY = ("orientation_steps", "orient_ema")
 
 
 #: Settings of how a step runs, not of what it makes: a change to one redoes nothing.
 EXECUTION_ONLY = ("threads",)
-
-
-#: Settings added after installs were first recorded, with the value that does what those
-#: installs did: a record without one of them matches that value.
-ADDED_LATER = {"orient_balance": 0.0}
 
 
 def same_settings(recorded: Any, settings: dict[str, Any]) -> bool:
@@ -331,8 +326,7 @@ def same_settings(recorded: Any, settings: dict[str, Any]) -> bool:
     def model(d: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in d.items() if k not in EXECUTION_ONLY}
 
-    return model({**{k: v for k, v in ADDED_LATER.items() if k in settings}, **recorded}) \
-        == model(settings)
+    return model(recorded) == model(settings)
 
 
 def position_settings(train: TrainSettings) -> dict[str, Any]:
@@ -357,9 +351,6 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if not 0 <= collect.boundary_margin_widths < 5:  # NaN fails too
         raise InstallError(f"--collect boundary_margin_widths: must be in [0, 5) robot "
                            f"widths, got {collect.boundary_margin_widths}")
-    if not 0 <= train.orient_balance <= 1:  # NaN fails too
-        raise InstallError(f"--train orient_balance: must be in [0, 1] (0 = off), got "
-                           f"{train.orient_balance}")
     if not 0 <= train.orient_ema < 1:  # NaN fails too
         raise InstallError(f"--train orient_ema: must be in [0, 1) (0 = off), got "
                            f"{train.orient_ema}")

@@ -863,27 +863,3 @@ def test_walk_rendered_ahead_is_the_walk_rendered_in_turn(tmp_path) -> None:
     # Most frames were rendered ahead; the turns' starts were guessed wrong and redone.
     assert ahead_ > 0.8 * settings.walk_frames and again > 0
     assert out_a["walk_legs"] == 2  # and the robot was set down at the second leg's place
-
-
-def test_size_balance_gives_each_band_of_box_heights_its_share() -> None:
-    """orient_balance 1: the crops of each quarter-octave band of box height together as
-    likely as those of any other; 0: every crop alike (None, the plain draw); a setting
-    added later matches the records made before it at its neutral value; out of [0, 1]
-    refused."""
-    from relay.detector.train import size_balance
-    from relay.install import InstallError, check_settings, same_settings
-
-    boxes = np.array([[0, 0, 20, 10]] * 90 + [[0, 0, 30, 40]] * 10, float)
-    p = size_balance(boxes, 1.0)
-    assert p is not None and p.sum() == pytest.approx(1.0)
-    assert p[:90].sum() == pytest.approx(0.5) and p[90:].sum() == pytest.approx(0.5)
-    half = size_balance(boxes, 0.5)
-    assert 0.1 < half[90:].sum() < 0.5
-    assert size_balance(boxes, 0.0) is None
-    old = {k: v for k, v in dataclasses.asdict(TrainSettings()).items()
-           if k != "orient_balance"}
-    assert same_settings(old, dataclasses.asdict(TrainSettings()))
-    assert not same_settings(old, dataclasses.asdict(TrainSettings(orient_balance=0.5)))
-    for bad in (1.5, -0.1, math.nan):
-        with pytest.raises(InstallError, match="orient_balance"):
-            check_settings(CollectSettings(), TrainSettings(orient_balance=bad))

@@ -116,11 +116,6 @@ class TrainSettings:
     # held-out error swings by several degrees from one evaluation to the next, and which
     # swing the best evaluation caught made one install's heading p95 12 deg, another's 38.
     orient_ema: float = 0.99
-    # Orientation crops drawn with weight 1 / n ** orient_balance, n the training crops whose
-    # box height lies in the same band (a quarter octave): the walk passes far, small
-    # robots less often than a view shows them, and its estimator is worst there. 0: every
-    # crop alike.
-    orient_balance: float = 0.0
 
     def steps_of(self, net: str) -> int:
         """The step budget of ``net`` ("refiner" or "orientation"): its own
@@ -1199,18 +1194,6 @@ def _orient_batch(data: OrientData, idx: np.ndarray, cfg: DetectorConfig,
     return _to_input(x), torch.from_numpy(ang)
 
 
-def size_balance(boxes: np.ndarray, power: float) -> np.ndarray | None:
-    """Sampling probabilities of boxes (N, 4), each 1 / n ** power for the n boxes whose
-    height lies in its quarter-octave band; None (every box alike) for power 0."""
-    if power <= 0 or not len(boxes):
-        return None
-    height = np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
-    band = np.floor(4 * np.log2(height)).astype(int)
-    _, where, count = np.unique(band, return_inverse=True, return_counts=True)
-    w = count[where].astype(np.float64) ** -power
-    return w / w.sum()
-
-
 def _orient_loss(out: torch.Tensor, ang: torch.Tensor, n_bins: int) -> torch.Tensor:
     """Soft-label cross entropy over circular bins + L1 on the true bin's residual."""
     w = 2 * math.pi / n_bins
@@ -1253,7 +1236,6 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
     if not tr.size or not val.size:
         raise RuntimeError("orientation: need training and held-out labelled frames")
     context = _orient_context(data, cfg)
-    weights = size_balance(data.boxes[tr], s.orient_balance)
     vx, va = _orient_batch(data, val, cfg, np.random.default_rng([s.seed, 42]), augment=False,
                            context=context)
 
@@ -1273,9 +1255,7 @@ def train_orientation(model: DetectorModel, data: OrientData, s: TrainSettings,
 
         def batch_fn(_step: int, rng: np.random.Generator = rng
                      ) -> tuple[torch.Tensor, torch.Tensor]:
-            idx = rng.choice(tr, s.batch) if weights is None else rng.choice(tr, s.batch,
-                                                                             p=weights)
-            return _orient_batch(data, idx, cfg, rng, True, context,
+            return _orient_batch(data, rng.choice(tr, s.batch), cfg, rng, True, context,
                                  math.radians(s.orient_rotate_deg), s.orient_squash,
                                  s.orient_blur)
 
