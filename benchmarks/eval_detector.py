@@ -56,7 +56,7 @@ from edge.sim.world import World
 from operators.detector import EMPTY_SCENE_LEVELS
 from relay.detector.collect import CollectSettings, jpeg_roundtrip, out_of_view_positions
 from relay.detector.labels import wrap_angle
-from relay.detector.model import Detector, load_checkpoint
+from relay.detector.model import Detector, empty_scene_known, load_checkpoint
 from relay.detector.track import HeadingTrack, HeadingTrackSettings
 from relay.detector.train import TrainSettings, install_camera, task_threads
 
@@ -127,7 +127,7 @@ def evaluate(det: Detector, world: World, cam: str, n_pos: int, n_neg: int, seed
         tracked = flip_tracked = action = None
         if o.seen and o.heading is not None:  # what the operator feeds its track
             mass = o.extra.get("opposite_mass")
-            step = tracker.update(stamp, o.heading, mass, o.center)
+            step = tracker.update(stamp, o.heading, mass, o.center, o.bbox[3] - o.bbox[1])
             tracked, action = step.heading, step.action
             flip_tracked = flip_tracker.update(stamp, o.heading, mass).heading
             scored = (t is not None and t.visible_fraction >= FULLY_VISIBLE and speed >= 0.05
@@ -306,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{summ['walk_missed_fully_visible']} walk frames missed)", flush=True)
         ck = load_checkpoint(ckpt)
         det = Detector(ck.model, ck.camera_id, ck.version,
-                       empty_scene_levels=a.empty_scene_levels)
+                       empty_scene_levels=a.empty_scene_levels
+                       if empty_scene_known(ck.data_summary) else 0.0)
         torch.set_num_threads(1)
         r = evaluate(det, World(sc, seed=sc.seed + 1000), cam, a.n_eval, a.n_neg,
                      seed=a.eval_seed)

@@ -33,9 +33,9 @@ def replay(feed: np.ndarray, settings: HeadingTrackSettings) -> np.ndarray:
     """Tracked heading error (deg) of every scored row of ``feed`` (see eval_detector)."""
     track = HeadingTrack(settings)
     errs = []
-    for stamp, heading, mass, cu, cv, truth, _box_h in feed:
+    for stamp, heading, mass, cu, cv, truth, box_h in feed:
         out = track.update(float(stamp), float(heading), None if math.isnan(mass) else
-                           float(mass), (float(cu), float(cv)))
+                           float(mass), (float(cu), float(cv)), float(box_h))
         if not math.isnan(truth):
             errs.append(abs(math.degrees(wrap_angle(out.heading - truth))))
     return np.array(errs or [math.nan])

@@ -53,7 +53,13 @@ import torch
 
 from relay import runtime
 from relay.config import require_finite, setting
-from relay.detector.model import Checkpoint, Detector, DetectorError, load_checkpoint
+from relay.detector.model import (
+    Checkpoint,
+    Detector,
+    DetectorError,
+    empty_scene_known,
+    load_checkpoint,
+)
 from relay.detector.track import HeadingTrack, HeadingTrackSettings
 from relay.keys import check_name
 from relay.messages import Detection, Frame
@@ -184,7 +190,9 @@ class DetectorOperator:
         heading = out.heading if entry.with_heading else None
         if heading is not None and entry.track is not None:
             heading = entry.track.update(frame.stamp_ns * 1e-9, heading,
-                                         out.extra.get("opposite_mass"), out.center).heading
+                                         out.extra.get("opposite_mass"), out.center,
+                                         out.bbox[3] - out.bbox[1] if out.bbox else None
+                                         ).heading
         return self.ctx.keys.detection(cam), Detection(
             cam=cam, seq=frame.seq, stamp_ns=frame.stamp_ns, seen=out.seen, bbox=out.bbox,
             center=out.center, heading=heading,
@@ -215,8 +223,10 @@ class DetectorOperator:
             entry.problem = f"the checkpoint is for camera {ck.camera_id!r}"
             return entry
         entry.problem = ""
+        # The gate only where the empty scene is known to be empty (made from negatives).
+        levels = self.settings.empty_scene_levels if empty_scene_known(ck.data_summary) else 0.0
         entry.detector = Detector(ck.model, ck.camera_id, ck.version,
-                                  empty_scene_levels=self.settings.empty_scene_levels)
+                                  empty_scene_levels=levels)
         entry.with_heading = heading_trained(ck.data_summary)
         entry.track = (HeadingTrack(self.settings.track_settings())
                        if self.settings.heading_track else None)

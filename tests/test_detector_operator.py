@@ -393,11 +393,12 @@ def test_frames_of_the_empty_scene_are_not_seen_without_running_the_networks(tmp
     """With the empty scene in the checkpoint, a frame of that scene (sensor noise, another
     exposure, JPEG) is 'not seen' and its networks do not run; a frame with something in
     it runs them (this model sees a robot in every frame it looks at); 0 turns the gate
-    off, and a negative threshold is refused."""
+    off, so does an empty scene not made from negatives, and a negative threshold is
+    refused."""
     empty = _scene(1)
     model = make_model()
     model.set_background(empty)
-    save_checkpoint(tmp_path / "7.pt", model, CFG, "7", {}, {})
+    save_checkpoint(tmp_path / "7.pt", model, CFG, "7", {"negatives": 120}, {})
     rng = np.random.default_rng(4)
     noisy = np.clip(empty * 1.06 + rng.normal(0, 2.0, empty.shape), 0, 255).astype(np.uint8)
     with_robot = noisy.copy()
@@ -419,6 +420,13 @@ def test_frames_of_the_empty_scene_are_not_seen_without_running_the_networks(tmp
     assert det.seen
     off = harness(tmp_path, empty_scene_levels=0.0)
     [(_, det)] = off.send(K.frame("7"), _jpeg_frame(noisy, 4))
+    assert det.seen
+    # An empty scene made from spin frames (too few negatives) may hold a faint robot:
+    # no gate for it.
+    spins_only = tmp_path / "spins"
+    spins_only.mkdir()
+    save_checkpoint(spins_only / "7.pt", model, CFG, "7", {"negatives": 3}, {})
+    [(_, det)] = harness(spins_only).send(K.frame("7"), _jpeg_frame(noisy, 5))
     assert det.seen
     with pytest.raises(config.ConfigError, match="empty_scene_levels"):
         config.load(DetectorOperatorSettings, empty_scene_levels=-1.0)

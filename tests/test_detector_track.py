@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -193,3 +194,33 @@ def test_the_motion_window_restarts_with_the_track():
     # Back after a gap, standing still at the far end: the old centres must not count.
     o = track.update(10.0, math.pi, None, centres[-1])
     assert o.action == "new" and len(track.centres) == 1
+
+
+def test_the_motion_weighs_more_for_a_far_robot():
+    """The share towards the motion is motion_weight for a near robot (box at least
+    large_box_px tall, or of unknown size), motion_weight_small for a far one (at most
+    small_box_px), linear between; the blend uses the frame's box height; bad sizes are
+    refused."""
+    s = HeadingTrackSettings(motion_weight=0.1, motion_weight_small=0.7, small_box_px=30.0,
+                             large_box_px=50.0)
+    track = HeadingTrack(s)
+    assert track.weight(None) == track.weight(50.0) == track.weight(80.0) == 0.1
+    assert track.weight(30.0) == track.weight(12.0) == 0.7
+    assert track.weight(40.0) == pytest.approx(0.4)
+    truth = 0.4
+    centres = drive(truth, 20, speed_px_s=40.0, noise_px=0.0, seed=2)
+    for height, weight in ((80.0, 0.1), (20.0, 0.7)):
+        track = HeadingTrack(dataclasses.replace(s, motion_gate_deg=30.0))
+        out = [track.update(k * DT, truth + math.radians(10), None, c, height)
+               for k, c in enumerate(centres)]
+        moving = [o for o in out if o.action == "motion"]
+        assert len(moving) >= 15
+        for o in moving:  # 10 deg off, moved ``weight`` of the way to the motion (~truth)
+            assert math.degrees(angle_err(o.heading, truth)) == pytest.approx(
+                10 * (1 - weight), abs=1.0)
+    with pytest.raises(ValueError, match="box height"):
+        HeadingTrack().update(0.0, 0.0, None, (1.0, 1.0), -3.0)
+    with pytest.raises(ValueError, match="small_box_px"):
+        HeadingTrackSettings(small_box_px=60.0, large_box_px=50.0)
+    with pytest.raises(ValueError, match="motion_weight_small"):
+        HeadingTrackSettings(motion_weight_small=1.2)

@@ -7,6 +7,7 @@ import io
 import itertools
 import math
 import shutil
+import signal
 import threading
 
 import cv2
@@ -788,18 +789,23 @@ def test_position_and_refiner_side_by_side_are_the_nets_trained_one_after_the_ot
 
 def test_work_side_by_side_stops_together_and_raises_the_error(spin_dir) -> None:
     """An error in the refiner stops the position net at its next step and is raised; an
-    interrupt of the position net stops the refiner before it ends."""
+    interrupt of the position net, or one while the refiner trains on alone, stops the
+    refiner before it ends."""
     from relay.detector import train as T
 
     data = position_data(spin_dir, 0.2)
     model = DetectorModel(DetectorConfig())  # no background: the refiner refuses to start
     s = TrainSettings(max_steps=100_000, batch=4, eval_every=1, patience=100_000,
                       max_seconds=1e6, threads=2)
-    steps: list[int] = []
+    position_steps: list[int] = []
+
+    def record(_stage: str, step: int, _total: int, info: dict) -> None:
+        if any(k.startswith("position_") for k in info):
+            position_steps.append(step)
+
     with pytest.raises(ValueError, match="refine_mask needs the model's background"):
-        T.train_position_and_refiner(model, data, s, lambda stage, step, total, _i:
-                                     steps.append(step))
-    assert max(steps) < 1000  # stopped long before its budget
+        T.train_position_and_refiner(model, data, s, record)
+    assert len(position_steps) < 1000  # the position net stopped long before its budget
 
     model.set_background(background_image(spin_dir))
     seen: list[tuple[str, int]] = []
@@ -812,8 +818,32 @@ def test_work_side_by_side_stops_together_and_raises_the_error(spin_dir) -> None
     with pytest.raises(KeyboardInterrupt):
         T.train_position_and_refiner(model, data, s, interrupt)
     assert seen and all(step < 1000 for _stage, step in seen)
-    # Both stopped: no refiner or batch-building thread lives on.
-    assert not [t for t in threading.enumerate() if t.name in ("refiner", "batches")]
+    _no_training_thread_lives_on()
+
+    # Ctrl-C while the position net is done and the refiner trains on alone.
+    # Bounded, so that a refiner left running fails the test (len < 1000) instead of hanging.
+    quick = dataclasses.replace(s, max_steps=2, refiner_steps=3000, eval_every=1)
+    refiner_steps: list[int] = []
+
+    def signal_once_alone(_stage: str, step: int, _total: int, info: dict) -> None:
+        if any(k.startswith("refiner_") for k in info):
+            refiner_steps.append(step)
+            if len(refiner_steps) == 20:  # the position net's two steps are long done
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        T.train_position_and_refiner(model, data, quick, signal_once_alone)
+    _no_training_thread_lives_on()
+    assert 20 <= len(refiner_steps) < 1000
+
+
+def _no_training_thread_lives_on() -> None:
+    """The refiner's and the batch builders' threads have ended (or are past their last
+    step: each signals its end just before it returns)."""
+    for t in threading.enumerate():
+        if t.name in ("refiner", "batches"):
+            t.join(5.0)
+            assert not t.is_alive(), t
 
 
 class _PixelDetector:

@@ -258,11 +258,27 @@ def mask_crop(crop: np.ndarray, bg_crop: np.ndarray, cfg: DetectorConfig) -> np.
     return mask_crops(crop[None], bg_crop[None], cfg)[0]
 
 
+BACKGROUND_MIN_FRAMES = 9  # negatives for the empty scene; fewer: spin frames join them
+
+
+def empty_scene_known(data_summary: dict[str, Any]) -> bool:
+    """Whether a checkpoint's empty scene is the median of frames without the robot (at
+    least ``BACKGROUND_MIN_FRAMES`` negatives, as its data summary counts them). Made from
+    spin frames instead, it may keep a faint robot where the spins stood, and the
+    empty-scene gate (:meth:`Detector.is_empty_scene`) must not answer for it."""
+    try:
+        return int(data_summary.get("negatives") or 0) >= BACKGROUND_MIN_FRAMES
+    except (TypeError, ValueError):
+        return False
+
+
 MASK_CHUNK = 8  # crops masked in one pass: more are slower (their arrays leave the cache)
 
 
 def mask_crops(crops: np.ndarray, bg_crops: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
     """:func:`mask_crop` of each of a batch (B, h, w, 3) of crops, ``MASK_CHUNK`` at once."""
+    if not len(crops):
+        return crops.astype(np.uint8, copy=True)
     if len(crops) > MASK_CHUNK:
         return np.concatenate([_mask_chunk(crops[i:i + MASK_CHUNK], bg_crops[i:i + MASK_CHUNK],
                                            cfg) for i in range(0, len(crops), MASK_CHUNK)])
@@ -463,6 +479,8 @@ class Detector:
         self._empty_small: np.ndarray | None = None
         if empty_scene_levels > 0 and self.background is not None:
             self._empty_small = downscale(self.background, self.cfg)
+            self._empty_f32 = self._empty_small.astype(np.float32)
+            self._empty_median = _median_brightness(self._empty_small[None])[0] + np.float32(1)
 
     @classmethod
     def load(cls, path: str | Path) -> Detector:
@@ -519,17 +537,17 @@ class Detector:
         a camera the robot is not in costs a fifth to a seventh of its detection
         (benchmarks/bench_empty_scene.py). The empty scenes of the default building's
         cameras differ from it by at most 12 levels (sensor noise, JPEG, flicker), a frame
-        with the robot in view, even at the image edge, by 84 or more: the operator's
-        default of 30 keeps a wide margin both ways. Anything else
+        with the robot in view, part of it at the image edge or behind furniture too, by
+        88 or more: the operator's default of 30 keeps a wide margin both ways. Use it only
+        with an empty scene made from frames without the robot (:func:`empty_scene_known`).
+        Anything else
         that differs from the empty scene (a person, moved furniture, a light switched on)
         only opens the gate. False when the gate is off."""
-        empty = self._empty_small
-        if empty is None:
+        if self._empty_small is None:
             return False
-        pair = np.stack([small, empty])
-        med = _median_brightness(pair) + np.float32(1.0)
-        gain = med[0] / max(med[1], np.float32(1.0))
-        d = np.abs(small.astype(np.float32) - gain * empty.astype(np.float32))
+        med = _median_brightness(small[None])[0] + np.float32(1.0)
+        gain = med / max(self._empty_median, np.float32(1.0))
+        d = np.abs(small.astype(np.float32) - gain * self._empty_f32)
         return bool(d.max() < self.empty_scene_levels)
 
     def _input(self, x: torch.Tensor) -> torch.Tensor:

@@ -26,13 +26,16 @@ over time tells such a flip from a real change:
   ``min_motion_px`` in that time. The robot drives forwards (the relay's controller and
   the install walk do), so that direction settles front/back outright. The published
   heading is then a blend of the (front/back-corrected) estimate and the motion direction,
-  ``motion_weight`` of the way towards the motion, when the two are within
-  ``motion_gate_deg``; else the motion direction alone. Neither cue is the better one
-  everywhere: the estimate is sharper where the estimator is good (the fitted direction
-  lags while the robot turns), the motion where it is not (parts of the view the
-  install's walk did not reach); their errors are largely independent, so the blend beats
-  either alone on held-out frames (``benchmarks/eval_detector.py``). A robot standing or
-  turning in place gives no motion direction and is tracked from the estimator alone, as
+  ``motion_weight`` of the way towards the motion for a near robot (box at least
+  ``large_box_px`` tall), ``motion_weight_small`` for a far one (at most ``small_box_px``),
+  linear between, when the two are within ``motion_gate_deg``; else the motion direction
+  alone. Neither cue is the better one everywhere: the estimate is sharper where the
+  estimator is good (near robots, many pixels; the fitted direction lags while the robot
+  turns), the motion where it is not (far robots, parts of the view the install's walk did
+  not reach); their errors are largely independent, so the blend beats either alone on
+  held-out frames (``benchmarks/eval_detector.py``, ``benchmarks/eval_track.py``). A robot
+  standing or turning in place gives no motion direction and is tracked from the estimator
+  alone, as
   above.
 
 Pure logic: no transport, no torch. Angles are radians (image heading, atan2(dv, du)),
@@ -79,8 +82,15 @@ class HeadingTrackSettings:
         45.0, "while moving, an estimate further than this from the direction of motion "
               "is replaced by that direction (deg)")
     motion_weight: float = setting(
-        0.3, "while moving, an estimate within the gate is moved this share of the way "
-             "towards the direction of motion (0: the estimate, 1: the motion)")
+        0.15, "while moving, an estimate within the gate is moved this share of the way "
+              "towards the direction of motion (0: the estimate, 1: the motion), for a "
+              "robot whose box is at least large_box_px tall, or of unknown size")
+    motion_weight_small: float = setting(
+        0.65, "the same share for a robot whose box is at most small_box_px tall (far: "
+              "the estimator reads it from fewer pixels); linear in the box height between")
+    small_box_px: float = setting(35.0, "box height (px) taken as small; the defaults suit "
+                                        "640x480 cameras")
+    large_box_px: float = setting(55.0, "box height (px) taken as large")
 
     def __post_init__(self) -> None:
         require_finite(self, "max_turn_rate", "max_gap_s", above=0)
@@ -91,9 +101,14 @@ class HeadingTrackSettings:
         if not 0 <= self.min_opposite_mass <= 1:
             raise ValueError(f"min_opposite_mass must be in [0, 1], got "
                              f"{self.min_opposite_mass}")
-        require_finite(self, "motion_weight")
-        if not 0 <= self.motion_weight <= 1:
-            raise ValueError(f"motion_weight must be in [0, 1], got {self.motion_weight}")
+        for name in ("motion_weight", "motion_weight_small"):
+            require_finite(self, name)
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        require_finite(self, "small_box_px", "large_box_px", above=0)
+        if self.small_box_px >= self.large_box_px:
+            raise ValueError(f"small_box_px ({self.small_box_px}) must be below large_box_px "
+                             f"({self.large_box_px})")
         require_finite(self, "motion_window_s", at_least=0)
         require_finite(self, "min_motion_px", above=0)
         if not 0 < self.motion_gate_deg <= 90:
@@ -131,15 +146,19 @@ class HeadingTrack:
         return self.heading is not None and self.consistent >= self.settings.confirm_frames
 
     def update(self, stamp: float, measured: float, opposite_mass: float | None = None,
-               center: tuple[float, float] | None = None) -> TrackedHeading:
+               center: tuple[float, float] | None = None,
+               box_height: float | None = None) -> TrackedHeading:
         """Feed one measurement (stamp s, heading rad; ``opposite_mass``: the estimator's
         probability for the direction opposite ``measured``, None if unknown; ``center``:
-        the robot's image centre, px, None if unknown)."""
+        the robot's image centre, px, None if unknown; ``box_height``: its box's height,
+        px, None if unknown)."""
         if not (math.isfinite(stamp) and math.isfinite(measured)):
             raise ValueError(f"heading track: stamp {stamp} and heading {measured} must be "
                              "finite")
         if center is not None and not all(math.isfinite(c) for c in center):
             raise ValueError(f"heading track: centre {center} must be finite")
+        if box_height is not None and not (math.isfinite(box_height) and box_height >= 0):
+            raise ValueError(f"heading track: box height {box_height} must be finite, >= 0")
         s = self.settings
         measured = wrap(measured)
         restart = (self.heading is None or self.stamp is None or stamp < self.stamp
@@ -148,7 +167,7 @@ class HeadingTrack:
             self.reset()
         direction = self._motion(stamp, center)
         if direction is not None:
-            return self._with_motion(stamp, measured, direction)
+            return self._with_motion(stamp, measured, direction, self.weight(box_height))
         if restart:
             return self._accept(stamp, measured, "new", False, consistent=1)
         assert self.heading is not None and self.stamp is not None
@@ -193,15 +212,26 @@ class HeadingTrack:
             return None
         return math.atan2(vv, vu)
 
-    def _with_motion(self, stamp: float, measured: float, direction: float
+    def weight(self, box_height: float | None) -> float:
+        """The share towards the motion for a robot of this box height (px; None: unknown,
+        taken as large)."""
+        s = self.settings
+        if box_height is None or box_height >= s.large_box_px:
+            return s.motion_weight
+        if box_height <= s.small_box_px:
+            return s.motion_weight_small
+        frac = (s.large_box_px - box_height) / (s.large_box_px - s.small_box_px)
+        return s.motion_weight + frac * (s.motion_weight_small - s.motion_weight)
+
+    def _with_motion(self, stamp: float, measured: float, direction: float, weight: float
                      ) -> TrackedHeading:
-        """The estimate, front/back settled by the motion and blended with it, or the
-        motion direction."""
+        """The estimate, front/back settled by the motion and blended with it (``weight``
+        of the way to it), or the motion direction."""
         s = self.settings
         front = measured if abs(wrap(measured - direction)) <= math.pi / 2 else wrap(
             measured + math.pi)
         off = wrap(front - direction)
-        out = (wrap(direction + (1 - s.motion_weight) * off)
+        out = (wrap(direction + (1 - weight) * off)
                if abs(off) <= math.radians(s.motion_gate_deg) else direction)
         confident = self.confident
         self.heading, self.stamp = out, stamp

@@ -60,6 +60,7 @@ from relay.detector.collect import (
 )
 from relay.detector.labels import headings_from_segments, spin_headings, wrap_angle
 from relay.detector.model import (
+    BACKGROUND_MIN_FRAMES,
     REFINE_OUT,
     Detector,
     DetectorConfig,
@@ -173,7 +174,7 @@ def photometric(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     orientation batch.
     """
     b = x.shape[0]
-    y = x.astype(np.float32)
+    y = x.astype(np.float32, order="C")  # C order: the row view below must be a view
     if b == 0:
         return y
     mean = y.mean(axis=(1, 2, 3), keepdims=True)
@@ -451,7 +452,7 @@ def background_image(root: Path, max_frames: int = 41) -> np.ndarray:
             n = len(ch["stamp_ns"])
             step = max(1, n // 12) if kind == "spins" else 1
             pick += [ch | {"_i": i} for i in range(0, n, step)]  # type: ignore[operator]
-        if len(pick) >= 9:
+        if len(pick) >= BACKGROUND_MIN_FRAMES:
             break
     if not pick:
         raise RuntimeError(f"{root}: no frames for the background")
@@ -584,10 +585,12 @@ class Cancelled(RuntimeError):
 
 
 class _CpuShares:
-    """This process's CPU time, shared out among the training loops running at the same
-    time: each loop's budget (:class:`_Loop`) counts its share, so a net trained beside
-    another (:func:`train_position_and_refiner`) gets the CPU time it gets alone, and the
-    batch builders' threads count for the loops they serve."""
+    """This process's CPU time, shared out equally among the training loops running at the
+    same time: each loop's budget (:class:`_Loop`) counts its share, so a net trained beside
+    another (:func:`train_position_and_refiner`) gets about the CPU time it gets alone (the
+    batch builders' threads are in the process's time; an equal split is exact when the
+    two cost alike). Where a budget binds, two nets trained at once are then not bit for
+    bit those trained one after the other; bounded by steps (the demo) they are."""
 
     def __init__(self, clock: Callable[[], float] = time.process_time) -> None:
         self.clock = clock
@@ -629,16 +632,19 @@ _CPU = _CpuShares()
 
 
 class _Batches:
-    """``make(step)`` for steps 1..n, in order; made one step ahead on a thread of its own
-    when ``ahead`` (numpy, OpenCV and torch let go of the interpreter in their heavy parts,
-    so the batch is built while the step before it trains), else when asked for. The same
-    batches either way: only this class calls ``make``, in step order. Use as a context
-    manager: leaving stops the thread (early stopping, an error, an interrupt)."""
+    """``make(step)`` for steps 1..n, in order; made ahead on a thread of its own when
+    ``ahead`` (one batch queued and the next being built: numpy, OpenCV and torch let go of
+    the interpreter in their heavy parts, so batches are built while the steps before them
+    train), else when asked for. The same batches either way: only this class calls
+    ``make``, in step order (a loop that stops early leaves up to two made and unused).
+    Use as a context manager: leaving stops the thread (early stopping, an error, an
+    interrupt)."""
 
     def __init__(self, make: Callable[[int], Any], n: int, ahead: bool) -> None:
         self.make, self.n, self.ahead = make, n, ahead
         self.queue: queue.Queue[tuple[int, Any, BaseException | None]] = queue.Queue(1)
         self.stop = threading.Event()
+        self.done = threading.Event()  # the thread's end (see train_position_and_refiner)
         self.thread: threading.Thread | None = None
 
     def __enter__(self) -> _Batches:
@@ -648,19 +654,23 @@ class _Batches:
         return self
 
     def _fill(self) -> None:
-        for step in range(1, self.n + 1):
-            try:
-                item: tuple[int, Any, BaseException | None] = (step, self.make(step), None)
-            except BaseException as exc:  # handed to the loop, which raises it
-                item = (step, None, exc)
-            while not self.stop.is_set():
+        try:
+            for step in range(1, self.n + 1):
                 try:
-                    self.queue.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            if self.stop.is_set() or item[2] is not None:
-                return
+                    item: tuple[int, Any, BaseException | None] = (step, self.make(step),
+                                                                   None)
+                except BaseException as exc:  # handed to the loop, which raises it
+                    item = (step, None, exc)
+                while not self.stop.is_set():
+                    try:
+                        self.queue.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self.stop.is_set() or item[2] is not None:
+                    return
+        finally:
+            self.done.set()
 
     def get(self, step: int) -> Any:
         if self.thread is None:
@@ -674,7 +684,7 @@ class _Batches:
     def __exit__(self, *exc: object) -> None:
         self.stop.set()
         if self.thread is not None:
-            self.thread.join()
+            self.done.wait()
 
 
 class _Loop:
@@ -1072,27 +1082,34 @@ def train_position_and_refiner(model: DetectorModel, data: PositionData, s: Trai
     cancel = threading.Event()
     refined: list[dict[str, float] | BaseException] = []
 
+    # Waited for with an event, not Thread.join: on Python 3.11 a Ctrl-C that interrupts
+    # join() marks the thread stopped while it runs on, and a second join() returns at once.
+    finished = threading.Event()
+
     def refine() -> None:
         try:
             refined.append(train_refiner(model, data, s, joint.of("refiner"), cancel))
+            joint.finish("refiner")
         except BaseException as exc:
             refined.append(exc)
             cancel.set()
         finally:
-            joint.finish("refiner")
+            finished.set()
 
     thread = threading.Thread(target=refine, name="refiner", daemon=True)
     thread.start()
     try:
-        out = train_position(model, data, s, joint.of("position"), cancel)
-        joint.finish("position")
-    except Cancelled:
-        out = {}  # the refiner failed: its error is raised below
-    except BaseException:
-        cancel.set()
-        raise
-    finally:
+        try:
+            out = train_position(model, data, s, joint.of("position"), cancel)
+            joint.finish("position")
+        except Cancelled:
+            out = {}  # the refiner failed: its error is raised below
+        finished.wait()
         thread.join()
+    except BaseException:  # also an interrupt while waiting for the refiner to end
+        cancel.set()
+        finished.wait()
+        raise
     if isinstance(refined[0], BaseException):
         raise refined[0]
     joint.complete()
