@@ -7,7 +7,7 @@ import io
 import itertools
 import math
 import shutil
-import signal
+import sys
 import threading
 
 import cv2
@@ -787,7 +787,7 @@ def test_position_and_refiner_side_by_side_are_the_nets_trained_one_after_the_ot
     assert calls_two[-1] == ("position + refiner", 14, 14)
 
 
-def test_work_side_by_side_stops_together_and_raises_the_error(spin_dir) -> None:
+def test_work_side_by_side_stops_together_and_raises_the_error(spin_dir, monkeypatch) -> None:
     """An error in the refiner stops the position net at its next step and is raised; an
     interrupt of the position net, or one while the refiner trains on alone, stops the
     refiner before it ends."""
@@ -820,21 +820,29 @@ def test_work_side_by_side_stops_together_and_raises_the_error(spin_dir) -> None
     assert seen and all(step < 1000 for _stage, step in seen)
     _no_training_thread_lives_on()
 
-    # Ctrl-C while the position net is done and the refiner trains on alone.
-    # Bounded, so that a refiner left running fails the test (len < 1000) instead of hanging.
+    # Ctrl-C while the position net is done and the refiner trains on alone: the wait for
+    # the refiner is interrupted (as a signal would, at its next check).
     quick = dataclasses.replace(s, max_steps=2, refiner_steps=3000, eval_every=1)
     refiner_steps: list[int] = []
+    interrupted: list[bool] = []
+    wait = T._wait
 
-    def signal_once_alone(_stage: str, step: int, _total: int, info: dict) -> None:
+    def interrupted_wait(event: threading.Event) -> None:
+        if not interrupted and sys._getframe(1).f_code.co_name == "train_position_and_refiner":
+            interrupted.append(True)
+            raise KeyboardInterrupt
+        wait(event)
+
+    def count(_stage: str, step: int, _total: int, info: dict) -> None:
         if any(k.startswith("refiner_") for k in info):
             refiner_steps.append(step)
-            if len(refiner_steps) == 20:  # the position net's two steps are long done
-                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
 
+    monkeypatch.setattr(T, "_wait", interrupted_wait)
     with pytest.raises(KeyboardInterrupt):
-        T.train_position_and_refiner(model, data, quick, signal_once_alone)
+        T.train_position_and_refiner(model, data, quick, count)
     _no_training_thread_lives_on()
-    assert 20 <= len(refiner_steps) < 1000
+    # Bounded, so that a refiner left running fails here (it would report 3000 steps).
+    assert interrupted and len(refiner_steps) < 1000
 
 
 def _no_training_thread_lives_on() -> None:

@@ -144,8 +144,9 @@ def side_by_side(threads: int) -> bool:
 def task_threads(threads: int) -> int:
     """torch's threads for one piece of an install's work: half its cores when it runs its
     work side by side (:func:`side_by_side`), else all (one). On two cores, then, every
-    network trains and detects on one torch thread, as in an install on one core: the
-    install is the same, bit for bit, on one core or two."""
+    network trains and detects on one torch thread, as in an install on one core: an
+    install bounded by steps is the same, bit for bit, on one core or two (a CPU-time
+    budget that binds stops where the load puts it, see :class:`_Loop`)."""
     cores = torch_threads(threads)
     return max(1, cores // 2) if side_by_side(threads) else cores
 
@@ -580,6 +581,13 @@ def focal_loss(logit: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pos_l.sum() + neg_l.sum()) / pos.sum().clamp(min=1.0)
 
 
+def _wait(event: threading.Event) -> None:
+    """Wait for ``event`` in short waits, so that a Ctrl-C is taken at once however the
+    platform's locks take signals."""
+    while not event.wait(0.05):
+        pass
+
+
 class Cancelled(RuntimeError):
     """A training loop stopped because the work beside it failed or was interrupted."""
 
@@ -684,7 +692,7 @@ class _Batches:
     def __exit__(self, *exc: object) -> None:
         self.stop.set()
         if self.thread is not None:
-            self.done.wait()
+            _wait(self.done)
 
 
 class _Loop:
@@ -1104,11 +1112,11 @@ def train_position_and_refiner(model: DetectorModel, data: PositionData, s: Trai
             joint.finish("position")
         except Cancelled:
             out = {}  # the refiner failed: its error is raised below
-        finished.wait()
+        _wait(finished)
         thread.join()
     except BaseException:  # also an interrupt while waiting for the refiner to end
         cancel.set()
-        finished.wait()
+        _wait(finished)
         raise
     if isinstance(refined[0], BaseException):
         raise refined[0]
