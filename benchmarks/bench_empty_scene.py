@@ -42,16 +42,14 @@ from edge.sim.scenario import SCENARIO_DIR, load_scenario
 from edge.sim.world import World
 from operators.detector import EMPTY_SCENE_LEVELS
 from relay.detector.collect import jpeg_roundtrip, out_of_view_positions
-from relay.detector.model import Detector, _median_brightness, downscale, load_checkpoint
+from relay.detector.model import Detector, downscale, load_checkpoint
 
 
 def difference(det: Detector, frame: np.ndarray) -> float:
     """The largest difference from the empty scene, as the gate measures it."""
-    small = downscale(frame, det.cfg)
-    empty = downscale(det.background, det.cfg)
-    med = _median_brightness(np.stack([small, empty])) + np.float32(1.0)
-    gain = med[0] / max(med[1], np.float32(1.0))
-    return float(np.abs(small.astype(np.float32) - gain * empty.astype(np.float32)).max())
+    out = det.empty_scene_difference(downscale(frame, det.cfg))
+    assert out is not None  # a gated detector
+    return out
 
 
 def camera_frames(world: World, cam: str, n: int, rng: np.random.Generator

@@ -16,7 +16,6 @@ default :class:`relay.detector.track.HeadingTrackSettings` (as ``eval_detector.p
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -27,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from relay.detector.labels import wrap_angle
 from relay.detector.track import HeadingTrack, HeadingTrackSettings
+from relay.install import apply_overrides
 
 
 def replay(feed: np.ndarray, settings: HeadingTrackSettings) -> np.ndarray:
@@ -42,22 +42,9 @@ def replay(feed: np.ndarray, settings: HeadingTrackSettings) -> np.ndarray:
 
 
 def parse_settings(pairs: list[str]) -> HeadingTrackSettings:
-    fields = {f.name: f for f in dataclasses.fields(HeadingTrackSettings)}
-    base = HeadingTrackSettings()
-    changes = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or key not in fields:
-            raise SystemExit(f"--set {pair!r}: expected KEY=VALUE with KEY one of "
-                             f"{', '.join(fields)}")
-        kind = type(getattr(base, key))
-        try:
-            changes[key] = kind(value)
-        except ValueError:
-            raise SystemExit(f"--set {pair!r}: {key} takes a {kind.__name__}") from None
     try:
-        return dataclasses.replace(base, **changes)
-    except ValueError as exc:
+        return apply_overrides(HeadingTrackSettings(), pairs, "--set")
+    except ValueError as exc:  # InstallError (a bad pair) or the settings' own checks
         raise SystemExit(f"--set: {exc}") from None
 
 

@@ -543,12 +543,18 @@ class Detector:
         Anything else
         that differs from the empty scene (a person, moved furniture, a light switched on)
         only opens the gate. False when the gate is off."""
+        difference = self.empty_scene_difference(small)
+        return difference is not None and difference < self.empty_scene_levels
+
+    def empty_scene_difference(self, small: np.ndarray) -> float | None:
+        """The largest difference (grey levels) of a downscaled frame from the empty scene,
+        its exposure matched, as :meth:`is_empty_scene` measures it; None when the gate
+        is off."""
         if self._empty_small is None:
-            return False
+            return None
         med = _median_brightness(small[None])[0] + np.float32(1.0)
         gain = med / max(self._empty_median, np.float32(1.0))
-        d = np.abs(small.astype(np.float32) - gain * self._empty_f32)
-        return bool(d.max() < self.empty_scene_levels)
+        return float(np.abs(small.astype(np.float32) - gain * self._empty_f32).max())
 
     def _input(self, x: torch.Tensor) -> torch.Tensor:
         return as_channels_last(x) if self.optimize else x
