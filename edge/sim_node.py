@@ -146,6 +146,10 @@ class SimNode:
         self.detected_cams: set[str] = set()  # cameras whose detector has answered
         self.await_cmd_from: int | None = None  # tick stamp a command must reach
         self.barrier_since = 0.0
+        # fast clock: the cameras of the tick being published, one frame per pump, the camera
+        # in control first (its detector and controller work while the others render)
+        self.tick_queue: list[str] = []
+        self.tick_truths: list[SimCameraTruth] = []
         self.lockstep_timeouts = 0
         self.ticks = 0
         self.wall_start: float | None = None
@@ -244,6 +248,12 @@ class SimNode:
 
     def pump_fast(self):
         self.first_pump_wall = self.first_pump_wall or self.wall_clock()
+        if self.tick_queue:  # the tick's next frame, published before the next is rendered
+            out = self._publish_frame(self.tick_queue.pop(0))
+            if not self.tick_queue:
+                out.extend(self._end_tick())
+            self.barrier_since = self.wall_clock()
+            return out
         if self.awaiting or self.await_cmd_from is not None:
             if self.wall_clock() - self.barrier_since < self.settings.step_timeout_s:
                 return None
@@ -270,6 +280,13 @@ class SimNode:
         world = self.world
         while True:
             due_cams = [c for c in self.cams if self.next_frame_ns[c] <= world.time_ns]
+            if due_cams and self.settings.clock == "fast":
+                # Physics waits for the tick: its frames come from the next pumps, one each.
+                self._begin_tick(due_cams)
+                out.extend(self._publish_frame(self.tick_queue.pop(0)))
+                if not self.tick_queue:
+                    out.extend(self._end_tick())
+                break
             if due_cams:
                 out.extend(self._publish_tick(due_cams))
             if world.time_ns >= target_ns:
@@ -313,42 +330,55 @@ class SimNode:
         return False
 
     def _publish_tick(self, cams: list[str]) -> list:
-        world, keys = self.world, self.ctx.keys
-        stamp = world.time_ns
-        quality = world.scenario.sensor.jpeg_quality
+        """Every frame of a tick at once (the realtime clock)."""
+        self._begin_tick(cams)
         out = []
-        truths = []
-        tick_cams = set()
-        for cam in cams:
-            model = world.camera(cam)
-            jpeg = encode_jpeg(world.render(cam), quality)
-            frame = Frame(cam=cam, seq=self.seq[cam], stamp_ns=stamp, width=model.width,
-                          height=model.height, jpeg=jpeg)
-            key = keys.frame(cam)
-            if (self.settings.clock == "fast" and cam in self.detected_cams
-                    and self.ctx.has_subscribers(key)):
-                self.awaiting.add((cam, frame.seq))
-            out.append((key, frame))
-            tick_cams.add(cam)
-            self.seq[cam] += 1
-            self.next_frame_ns[cam] += self.period_ns[cam]
-            if self.settings.publish_truth:
-                t = world.truth(cam)
-                truths.append(SimCameraTruth(
-                    cam=cam, visible=t.visible, visible_fraction=float(t.visible_fraction),
-                    bbox=tuple(map(float, t.bbox)) if t.bbox else None,
-                    center=tuple(map(float, t.center)) if t.center else None,
-                    heading=float(t.heading_img) if t.heading_img is not None else None))
-        if (self.settings.clock == "fast" and self.engaged and self.control_cam in tick_cams):
-            self.await_cmd_from = stamp
+        while self.tick_queue:
+            out.extend(self._publish_frame(self.tick_queue.pop(0)))
+        return out + self._end_tick()
+
+    def _begin_tick(self, cams: list[str]) -> None:
+        """Queue a tick's frames (the camera in control first) and, on the fast clock, await
+        a command for it when that camera is among them."""
+        control = self.control_cam if self.control_cam in cams else None
+        self.tick_queue = ([control] if control else []) + [c for c in cams if c != control]
+        self.tick_truths = []
+        if self.settings.clock == "fast" and self.engaged and control:
+            self.await_cmd_from = self.world.time_ns
+
+    def _publish_frame(self, cam: str) -> list:
+        world = self.world
+        model = world.camera(cam)
+        jpeg = encode_jpeg(world.render(cam), world.scenario.sensor.jpeg_quality)
+        frame = Frame(cam=cam, seq=self.seq[cam], stamp_ns=world.time_ns, width=model.width,
+                      height=model.height, jpeg=jpeg)
+        key = self.ctx.keys.frame(cam)
+        if (self.settings.clock == "fast" and cam in self.detected_cams
+                and self.ctx.has_subscribers(key)):
+            self.awaiting.add((cam, frame.seq))
+        self.seq[cam] += 1
+        self.next_frame_ns[cam] += self.period_ns[cam]
         if self.settings.publish_truth:
-            out.append((keys.sim("truth"), SimTruth(
-                robot=self.settings.robot, stamp_ns=stamp,
-                pose=tuple(map(float, world.robot_pose())),
-                velocity=tuple(map(float, world.robot_velocity())), cams=tuple(truths),
-                collisions=len(world.collisions))))
+            t = world.truth(cam)
+            self.tick_truths.append(SimCameraTruth(
+                cam=cam, visible=t.visible, visible_fraction=float(t.visible_fraction),
+                bbox=tuple(map(float, t.bbox)) if t.bbox else None,
+                center=tuple(map(float, t.center)) if t.center else None,
+                heading=float(t.heading_img) if t.heading_img is not None else None))
+        return [(key, frame)]
+
+    def _end_tick(self) -> list:
+        world = self.world
         self.ticks += 1
-        return out
+        if not self.settings.publish_truth:
+            return []
+        order = {cam: i for i, cam in enumerate(self.cams)}  # the cameras' own order
+        truths = tuple(sorted(self.tick_truths, key=lambda t: order[t.cam]))
+        return [(self.ctx.keys.sim("truth"), SimTruth(
+            robot=self.settings.robot, stamp_ns=world.time_ns,
+            pose=tuple(map(float, world.robot_pose())),
+            velocity=tuple(map(float, world.robot_velocity())), cams=truths,
+            collisions=len(world.collisions)))]
 
     def _collisions(self) -> list:
         new = self.world.collisions[self.reported_collisions:]

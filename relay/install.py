@@ -351,6 +351,12 @@ def check_settings(collect: CollectSettings, train: TrainSettings) -> None:
     if not 0 <= collect.boundary_margin_widths < 5:  # NaN fails too
         raise InstallError(f"--collect boundary_margin_widths: must be in [0, 5) robot "
                            f"widths, got {collect.boundary_margin_widths}")
+    if not 0 <= collect.coverage_bias <= 1:  # NaN fails too
+        raise InstallError(f"--collect coverage_bias: must be in [0, 1] (a share of the "
+                           f"turns), got {collect.coverage_bias}")
+    if not 0 <= collect.coverage_by_direction <= 4:
+        raise InstallError(f"--collect coverage_by_direction: must be in [0, 4] (0 = cells "
+                           f"only), got {collect.coverage_by_direction}")
     if not 0 <= train.orient_ema < 1:  # NaN fails too
         raise InstallError(f"--train orient_ema: must be in [0, 1) (0 = off), got "
                            f"{train.orient_ema}")
@@ -606,7 +612,8 @@ class Installer:
     def _walk_settings(self) -> dict[str, Any]:
         keys = ("walk_frames", "walk_starts", "walk_extra_legs", "walk_speed", "turn_rate",
                 "boundary_margin_px", "boundary_margin_widths", "coverage_bias",
-                "coverage_by_floor", "settle_frames", "chunk_frames", "seed")
+                "coverage_by_floor", "coverage_by_direction", "settle_frames", "chunk_frames",
+                "seed")
         return {k: getattr(self.collect, k) for k in keys}
 
     def _start_walk(self, data: CameraData, settings: dict[str, Any], inputs: Any) -> None:

@@ -178,7 +178,8 @@ def test_mask_crop_keeps_the_robot_and_greys_the_background() -> None:
     full = np.zeros((128, 160, 3), np.uint8)
     full[40:60, 60:80] = 200
     plain = orientation_crop(full, None, 70.0, 50.0, 32.0, SMALL)
-    assert plain.shape == (SMALL.crop, SMALL.crop, 3) and plain.max() == 200
+    side = SMALL.orientation_side  # its own size (48), not the refiner's
+    assert plain.shape == (side, side, 3) and plain.max() == 200
 
 
 @pytest.mark.parametrize("side", [1, 2, 7, 64, 65, 96])

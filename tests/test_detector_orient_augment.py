@@ -69,7 +69,8 @@ def test_heading_estimate_of_the_mirror_pair_is_consistent() -> None:
     cfg = DetectorConfig(frame_w=160, frame_h=128, in_w=80, in_h=64,
                          pos_channels=(8, 8, 8), crop_channels=(8, 8, 8, 8))
     det = Detector(DetectorModel(cfg))
-    crop = np.random.default_rng(2).integers(0, 255, (cfg.crop, cfg.crop, 3), np.uint8)
+    side = cfg.orientation_side
+    crop = np.random.default_rng(2).integers(0, 255, (side, side, 3), np.uint8)
     est = det.heading_estimate(crop)
     mirrored = det.heading_estimate(np.ascontiguousarray(crop[:, ::-1]))
     # The mirror crop's answers are the crop's mirrored (a -> pi - a), its opposite mass too.

@@ -275,6 +275,10 @@ def test_orientation_steps_set_the_estimators_budget_alone() -> None:
     for bad in (-0.1, math.nan, 5.0):
         with pytest.raises(InstallError, match="boundary_margin_widths"):
             check_settings(CollectSettings(boundary_margin_widths=bad), s)
+    for field, bad in (("coverage_bias", 1.5), ("coverage_bias", math.nan),
+                       ("coverage_by_direction", -1.0), ("coverage_by_direction", math.nan)):
+        with pytest.raises(InstallError, match=field):
+            check_settings(CollectSettings(**{field: bad}), s)
 
 
 class _TruthDetector:

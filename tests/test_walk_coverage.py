@@ -129,7 +129,10 @@ def floor_walk_reach(margin_px: int, margin_widths: float, seed: int,
     """(share of frames on the farthest sixth of the floor, frames past the floor's edge)
     for a walk with a boundary margin of ``margin_px`` plus ``margin_widths`` box widths."""
     mask = floor_region()
-    s = CollectSettings(coverage_bias=0.9, boundary_margin_widths=margin_widths)
+    # Cells only: aiming by direction too sends more runs along the floor's edges (a fifth
+    # more frames past them in this toy), which is not what is compared here.
+    s = CollectSettings(coverage_bias=0.9, boundary_margin_widths=margin_widths,
+                        coverage_by_direction=0.0)
     # The walk boundary: the floor eroded by margin_px, as walk_boundary does.
     k = 2 * margin_px + 1
     region = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
@@ -247,3 +250,49 @@ def test_turns_aim_only_at_pixels_a_straight_drive_reaches():
     # angle: no straight line reaches the right room, and it aims in the left one.
     corner = (185.0, 30.0)
     assert all(walker._aim_point(corner)[0] < 190 for _ in range(50))
+
+
+def test_direction_bins_are_centred_on_the_image_axes():
+    from relay.detector.collect import direction_bin
+
+    angles = np.radians([0.0, 44.0, 46.0, 90.0, 180.0, -180.0, -90.0, -46.0, -44.0, 359.0])
+    assert direction_bin(angles).tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 0, 0]
+
+
+def aimed_directions(power: float, seed: int = 0) -> np.ndarray:
+    """Image directions (bins) of 300 aims from the centre of a square region whose every
+    cell was driven through up and down the image only."""
+    from relay.detector.collect import direction_bin
+
+    mask = np.zeros((240, 240), np.uint8)
+    mask[10:230, 10:230] = 1
+    walker = _Walker(mask, CollectSettings(coverage_by_direction=power), FPS,
+                     np.random.default_rng(seed))
+    for u in range(20, 230, 15):  # straight runs down the image, then up, in every column
+        for v in [*range(15, 226, 3), *range(225, 14, -3)]:
+            walker.command(True, (float(u), float(v)))
+    centre = (120.0, 120.0)
+    aims = [walker._aim_point(centre) for _ in range(300)]
+    return direction_bin(np.array([math.atan2(a[1] - centre[1], a[0] - centre[0])
+                                   for a in aims]))
+
+
+def test_turns_aimed_by_direction_favour_directions_the_cells_lack():
+    from relay.detector.collect import DIRECTION_BINS
+
+    mask = np.zeros((240, 240), np.uint8)
+    mask[10:230, 10:230] = 1
+    walker = _Walker(mask, CollectSettings(), FPS, np.random.default_rng(0))
+    for v in [*range(15, 226, 3), *range(225, 14, -3)]:
+        walker.command(True, (120.0, float(v)))
+    counts = walker.direction_visits.sum(0)
+    # Only up and down counted: straight frames with a direction of motion, by bin.
+    assert counts[1] > 0 and counts[3] > 0 and counts[0] == counts[2] == 0
+    assert counts.sum() <= walker.visits.sum() and DIRECTION_BINS == 4
+    by_direction = aimed_directions(1.0)
+    by_cell = aimed_directions(0.0)
+    sideways = lambda bins: float(np.mean((bins == 0) | (bins == 2)))  # noqa: E731
+    # Every cell has been driven up and down only: by cell alone, aims go every way (about
+    # half of them sideways); by direction, nearly all go across the image.
+    assert 0.3 < sideways(by_cell) < 0.7
+    assert sideways(by_direction) > 0.9

@@ -87,6 +87,13 @@ class CollectSettings:
     # default: it helped one camera and hurt two (eval_detector.py), the box height being a
     # poor scale where the camera sees the robot's mast.
     coverage_by_floor: bool = False
+    # Aim those turns also by direction: a cell's weight for a line towards it is multiplied
+    # by how rare that image direction (one of DIRECTION_BINS) is among the straight frames
+    # driven in the cell so far, to this power. Without it a part of the view reached along
+    # one line only (a room seen through a door, entered and left up and down the image) is
+    # labelled with two headings, and the estimator fails there on a robot crossing it.
+    # 0: cells only.
+    coverage_by_direction: float = 1.0
     chunk_frames: int = 200  # walk frames per chunk file
     seed: int = 0
 
@@ -392,6 +399,7 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
 
 
 COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
+DIRECTION_BINS = 4  # image directions of straight driving counted per cell: right, down, ...
 YAW_SIGN_MAX_RAD = 2.6  # a turn this large or larger shows no clear sign in the image
 YAW_TEACHING_MAX_RAD = 2.45  # random turns stay below this until the sign is known
 TRACK_FRAMES = 10  # straight-driving centres the walker keeps
@@ -439,6 +447,14 @@ class BoxScale:
         return np.clip(a * u + b * v + c, 0.5 * self.h_lo, 2.0 * self.h_hi)
 
 
+def direction_bin(angle: Any) -> Any:
+    """The DIRECTION_BINS bin of image direction(s) ``angle`` (rad): bin 0 is centred on
+    +u (right), bin 1 on +v (down), and so on."""
+    width = 2 * math.pi / DIRECTION_BINS
+    return (np.floor((np.asarray(angle) + width / 2) / width).astype(np.int64)
+            % DIRECTION_BINS)
+
+
 class _Walker:
     """Image-space random walk state machine on detected centres only."""
 
@@ -462,6 +478,8 @@ class _Walker:
         vv, uu = np.nonzero(boundary)
         self.box = (uu.min(), vv.min(), uu.max() + 1, vv.max() + 1) if len(uu) else None
         self.visits = np.zeros((COVERAGE_CELLS, COVERAGE_CELLS), np.int64)
+        # Straight-driving frames per cell and image direction (coverage_by_direction).
+        self.direction_visits = np.zeros((COVERAGE_CELLS ** 2, DIRECTION_BINS), np.int64)
         self.cell_free = np.zeros_like(self.visits, bool)
         self.sample_uv: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.sample_cell = np.zeros(0, np.int64)
@@ -547,10 +565,24 @@ class _Walker:
         area = self._cell_area()
         area_of = area.ravel()[cells] if np.ndim(area) else np.ones(cells.size)
         weight = area_of / (1.0 + self.visits.ravel()[cells])
+        if self.s.coverage_by_direction > 0:
+            weight = weight * self._direction_rarity(center, tu[seen], tv[seen], cells
+                                                     ) ** self.s.coverage_by_direction
         # A cell's weight, shared among its pixels in sight: cells are drawn by weight.
         share = weight / np.bincount(cells, minlength=self.visits.size)[cells]
         k = int(self.rng.choice(cells.size, p=share / share.sum()))
         return float(tu[seen][k]), float(tv[seen][k])
+
+    def _direction_rarity(self, c: tuple[float, float], tu: np.ndarray, tv: np.ndarray,
+                          cells: np.ndarray) -> np.ndarray:
+        """Per target pixel, how rare the image direction from ``c`` to it is among the
+        straight frames of its cell: the share a uniform spread would give over the share
+        seen (add-one smoothed), so 1 for an even spread and an unvisited cell, above 1 for
+        a direction the cell lacks."""
+        bins = direction_bin(np.arctan2(tv - c[1], tu - c[0]))
+        counts = self.direction_visits[cells]
+        return (counts.sum(1) + DIRECTION_BINS) / (
+            DIRECTION_BINS * (counts[np.arange(cells.size), bins] + 1.0))
 
     def _in_sight(self, c: tuple[float, float], tu: np.ndarray, tv: np.ndarray) -> np.ndarray:
         """Per target pixel, whether the segment from ``c`` to it stays in the region."""
@@ -679,6 +711,11 @@ class _Walker:
         if seen and center is not None and self.straight_for > self.s.settle_frames:
             self.track.append(center)
             del self.track[:-TRACK_FRAMES]  # the last second of straight driving (at 10 fps)
+            direction = self._direction()
+            if direction is not None and self.box is not None:
+                row, col = self._cell(center[0], center[1])
+                self.direction_visits[int(row) * COVERAGE_CELLS + int(col),
+                                      direction_bin(direction)] += 1
             if self.before_turn is not None:  # until the direction after the turn shows
                 self._learn_yaw_sign()
         return self.s.walk_speed, 0.0

@@ -10,7 +10,9 @@ Three small CNNs, trained per camera from scratch (no downloaded weights):
    the coarse box, scale-normalised: the centre and box to about a pixel, and an
    objectness logit that rejects false peaks. It sees the robot on grey, as the
    orientation estimator does (below).
-3. :class:`CropNet` as orientation estimator on the refined box crop: image heading as
+3. :class:`CropNet` as orientation estimator on the refined box crop (``orient_crop``,
+   48x48: near robots are downscaled into it, far ones are seen at about their own
+   resolution; 0 = ``crop``, as checkpoints from before the field): image heading as
    ``n_bins`` (36) bin classification plus a per-bin residual, after Ruiz et al.,
    "Fine-grained head pose estimation without keypoints" (HopeNet), with circular bins.
    Its crop shows the robot on neutral grey: the camera is fixed, so the empty scene
@@ -66,6 +68,7 @@ class DetectorConfig:
     pos_channels: tuple[int, int, int] = (16, 32, 48)  # PositionNet widths per scale
     crop: int = 64  # px, side of the CropNet input
     crop_channels: tuple[int, int, int, int] = (16, 32, 48, 64)
+    orient_crop: int = 48  # px, side of the orientation estimator's input (0: crop)
     n_bins: int = 36  # orientation bins over 360 deg
     coarse_margin: float = 1.4  # refiner crop side = coarse_margin * box max side + pad
     orient_margin: float = 1.25  # orientation crop side = orient_margin * max side + pad
@@ -92,6 +95,13 @@ class DetectorConfig:
             raise DetectorError("config: input size must be a multiple of 4 * stride")
         if self.crop % 16 or self.n_bins < 4:
             raise DetectorError("config: crop must be a multiple of 16 and n_bins >= 4")
+        if self.orient_crop < 0 or self.orient_crop % 16:
+            raise DetectorError("config: orient_crop must be 0 or a multiple of 16")
+
+    @property
+    def orientation_side(self) -> int:
+        """px, side of the orientation estimator's input crop."""
+        return self.orient_crop or self.crop
 
     @property
     def scale(self) -> float:
@@ -114,6 +124,7 @@ class DetectorConfig:
             raise DetectorError(f"config: unknown fields {sorted(unknown)}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         kw.setdefault("refine_mask", False)  # what checkpoints before the field did
+        kw.setdefault("orient_crop", 0)  # ... and this
         try:
             cfg = cls(**kw)
         except TypeError as e:
@@ -158,19 +169,21 @@ class PositionNet(nn.Module):
 
 
 class CropNet(nn.Module):
-    """Crop (B, 3, crop, crop) -> (B, n_out): four stride-2 stages, global pooling, linear."""
+    """Crop (B, 3, side, side) -> (B, n_out): four stride-2 stages, flattened, two linear
+    layers (``side`` defaults to ``cfg.crop``, 64; the shapes below are for 64)."""
 
-    def __init__(self, cfg: DetectorConfig, n_out: int):
+    def __init__(self, cfg: DetectorConfig, n_out: int, side: int = 0):
         super().__init__()
         c = cfg.crop_channels
+        cells = (side or cfg.crop) // 16
         self.body = nn.Sequential(
             _conv(3, c[0], 2), _conv(c[0], c[0]),   # 32x32
             _conv(c[0], c[1], 2), _conv(c[1], c[1]),  # 16x16
             _conv(c[1], c[2], 2), _conv(c[2], c[2]),  # 8x8
             _conv(c[2], c[3], 2))                     # 4x4
         # Flatten the 4x4 map instead of pooling it away: position in the crop is the answer.
-        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c[3] * 16, 128), nn.ReLU(inplace=True),
-                                nn.Linear(128, n_out))
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c[3] * cells * cells, 128),
+                                nn.ReLU(inplace=True), nn.Linear(128, n_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.body(x))
@@ -188,7 +201,8 @@ class DetectorModel(nn.Module):
         self.cfg = cfg
         self.position = PositionNet(cfg)
         self.refiner = CropNet(cfg, REFINE_OUT)
-        self.orientation = CropNet(cfg, 2 * cfg.n_bins)  # bin logits, bin residuals
+        self.orientation = CropNet(cfg, 2 * cfg.n_bins, cfg.orientation_side)  # bin logits,
+        # bin residuals
         # The empty scene (BGR uint8, HxWx3) for background subtraction; a buffer so that it
         # travels in the checkpoint's state dict. All zero until set_background().
         self.register_buffer("background", torch.zeros(cfg.frame_h, cfg.frame_w, 3,
@@ -338,19 +352,21 @@ def _median_brightness(images: np.ndarray) -> np.ndarray:
 
 
 def background_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
-                    side: float, cfg: DetectorConfig, masked: bool) -> np.ndarray:
-    """A ``cfg.crop`` square crop, with the robot on grey (:func:`mask_crop`) when ``masked``
-    and the empty scene is known."""
-    crop = crop_square(frame, cu, cv_, side, cfg.crop)
+                    side: float, cfg: DetectorConfig, masked: bool, out: int = 0) -> np.ndarray:
+    """An ``out`` (default ``cfg.crop``) square crop, with the robot on grey
+    (:func:`mask_crop`) when ``masked`` and the empty scene is known."""
+    out = out or cfg.crop
+    crop = crop_square(frame, cu, cv_, side, out)
     if masked and background is not None:
-        crop = mask_crop(crop, crop_square(background, cu, cv_, side, cfg.crop), cfg)
+        crop = mask_crop(crop, crop_square(background, cu, cv_, side, out), cfg)
     return crop
 
 
 def orientation_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
                      side: float, cfg: DetectorConfig) -> np.ndarray:
     """The orientation estimator's input crop (masked when the config says so)."""
-    return background_crop(frame, background, cu, cv_, side, cfg, cfg.orient_mask)
+    return background_crop(frame, background, cu, cv_, side, cfg, cfg.orient_mask,
+                           cfg.orientation_side)
 
 
 def refiner_crop(frame: np.ndarray, background: np.ndarray | None, cu: float, cv_: float,
@@ -571,6 +587,9 @@ class Detector:
         """
         cfg = self.cfg
         n = cfg.n_bins
+        side = cfg.orientation_side
+        if crop.shape != (side, side, 3):
+            raise DetectorError(f"orientation crop: expected {side}x{side}x3, got {crop.shape}")
         if not cfg.orient_mirror:
             out = self._orientation(self._input(to_tensor(crop)[None]))
             a = float(decode_heading(out, n)[0])

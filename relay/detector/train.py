@@ -1142,9 +1142,10 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
     crop's side at the same px per crop px, masked as at inference. Masking (a median and a
     dilation per crop) is done once here instead of for every augmented sample. The crops
     are kept in ``data.context``; those already there for the same settings are reused."""
-    m = round(cfg.crop * CONTEXT)
+    side_px = cfg.orientation_side
+    m = round(side_px * CONTEXT)
     masked = cfg.orient_mask and data.background is not None
-    key = (m, cfg.crop, cfg.orient_margin, cfg.crop_pad, masked, cfg.mask_lo, cfg.mask_hi)
+    key = (m, side_px, cfg.orient_margin, cfg.crop_pad, masked, cfg.mask_lo, cfg.mask_hi)
     out = np.empty((len(data.boxes), m, m, 3), np.uint8)
     have = 0
     if data.context is not None:
@@ -1156,9 +1157,9 @@ def _orient_context(data: OrientData, cfg: DetectorConfig) -> np.ndarray:
             out[:have] = made
     for i in range(have, len(data.boxes)):
         cu, cv_, side = crop_window(data.boxes[i], cfg.orient_margin, cfg.crop_pad)
-        crop = crop_square(data.frames[i], cu, cv_, side * m / cfg.crop, m)
+        crop = crop_square(data.frames[i], cu, cv_, side * m / side_px, m)
         if masked:
-            bgc = crop_square(data.background, cu, cv_, side * m / cfg.crop, m)
+            bgc = crop_square(data.background, cu, cv_, side * m / side_px, m)
             crop = mask_crop(crop, bgc, cfg)
         out[i] = crop
     data.context = (key, data.boxes.copy(), data.background, out)
@@ -1177,7 +1178,7 @@ def _orient_batch(data: OrientData, idx: np.ndarray, cfg: DetectorConfig,
     the (background-free) crop fill the gaps between them. ``squash`` and ``blur``: see
     :class:`TrainSettings` (``orient_squash``, ``orient_blur``).
     """
-    n = cfg.crop
+    n = cfg.orientation_side
     imgs = np.empty((len(idx), n, n, 3), np.uint8)
     ang = np.empty(len(idx), np.float64)
     for b, i in enumerate(idx):
@@ -1346,7 +1347,9 @@ def train_orientation_stages(model: DetectorModel, root: Path, walk: OrientData,
 
 NEG_MARGIN = 1.5  # the threshold sits this many times above the best empty-scene score ...
 POS_SHARE = 0.5  # ... but at most this share of the robot's low scores (2nd percentile)
-POSITION_VERSION = 2  # part of the position step's inputs: 2, the refiner's crop masked
+# Part of the position step's inputs (a change redoes the install from it): 2, the refiner's
+# crop masked; 3, the orientation crop 48 px (its net is made with the position step's).
+POSITION_VERSION = 3
 CALIBRATION_VERSION = 1  # part of the orientation step's inputs: a change re-calibrates
 
 

@@ -260,3 +260,32 @@ def test_an_external_robot_edge_drives_the_simulated_base(make_room):
     assert sim.world.robot_velocity() == (0.0, 0.0)
     with pytest.raises(ConfigError, match="needs clock realtime"):
         load(SimSettings, robot_edge="external", clock="fast")
+
+
+def test_fast_clock_publishes_a_tick_a_frame_per_pump_the_camera_in_control_first():
+    # Each pump renders and publishes one frame, so a detector works on the first while the
+    # simulator renders the next; the camera in control comes first (its detection and the
+    # command it leads to are what the tick waits for longest). Physics waits for the tick.
+    from edge.sim.scenario import load_scenario
+
+    sim, h = node(load_scenario("default"))
+    cams = list(sim.cams)
+    assert len(cams) == 6
+    ticks: list[list[tuple[str, int]]] = []
+    for tick in range(2):
+        if tick == 1:  # the robot is now driven from the fourth camera
+            h.send(K.status("tb2"), m.Status("tb2", 0, "driving", cam=cams[3]))
+        frames = []
+        for pump in range(len(cams)):
+            out = h.tick("pump_fast")
+            [(cam, stamp)] = [(msg.cam, msg.stamp_ns) for key, msg in out
+                              if isinstance(msg, m.Frame) and key == K.frame(msg.cam)]
+            frames.append((cam, stamp))
+            assert sim.world.time_ns == stamp  # no physics inside a tick
+            # The tick's truth comes with its last frame, in the cameras' own order.
+            assert len(truths(out)) == (1 if pump == len(cams) - 1 else 0)
+        assert [c.cam for c in truths(out)[0].cams] == cams
+        ticks.append(frames)
+    assert [c for c, _ in ticks[0]] == cams
+    assert [c for c, _ in ticks[1]] == [cams[3]] + [c for c in cams if c != cams[3]]
+    assert {s for _, s in ticks[0]} == {0} and {s for _, s in ticks[1]} == {100_000_000}
