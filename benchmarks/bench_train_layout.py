@@ -7,7 +7,9 @@ Usage::
 
 Per network: ms per AdamW step (forward, backward, update) on one batch of random input of
 the size training uses, after warm-up steps, both layouts in the same run, and the ratio
-channels-last / NCHW (below 1: channels-last is faster).
+channels-last / NCHW (below 1: channels-last is faster). ``orient_64px`` is the orientation
+estimator on 64 px crops (before ``DetectorConfig.orient_crop``): its channels-last time
+against the ``orientation`` row's is what the 48 px crop saves a step.
 """
 
 from __future__ import annotations
@@ -55,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     nets = {
         "position": (lambda: PositionNet(cfg), (s.batch, 3, s.patch, s.patch)),
         "refiner": (lambda: CropNet(cfg, REFINE_OUT), (s.batch, 3, cfg.crop, cfg.crop)),
-        "orientation": (lambda: CropNet(cfg, 2 * cfg.n_bins), (s.batch, 3, cfg.crop, cfg.crop)),
+        "orientation": (lambda: CropNet(cfg, 2 * cfg.n_bins, cfg.orientation_side),
+                        (s.batch, 3, cfg.orientation_side, cfg.orientation_side)),
+        # The orientation estimator on the refiner's 64 px crops, as before orient_crop.
+        "orient_64px": (lambda: CropNet(cfg, 2 * cfg.n_bins, cfg.crop),
+                        (s.batch, 3, cfg.crop, cfg.crop)),
     }
     print(f"torch {torch.__version__}, {a.threads} thread(s), batch {s.batch}")
     print(f"{'network':>12} {'nchw_ms':>8} {'cl_ms':>8} {'ratio':>6}")

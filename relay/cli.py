@@ -170,8 +170,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
 #: machine: at 120 s, the orientation training of an install run beside other work
 #: stopped at step 1001 of 1200, and a different detector came out).
 DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "150",
-                   "--train", "max_steps=300", "--train", "orientation_steps=1200",
-                   "--train", "refiner_steps=900",
+                   "--train", "max_steps=300", "--train", "orientation_steps=1000",
+                   "--train", "refiner_steps=700",
                    "--train", "max_seconds=600")
 
 
