@@ -13,7 +13,7 @@ on the same held-out trajectories (per-frame heading h_, tracked t_; val: the tr
 best held-out score, median + 0.2 p95 deg on walk runs; steps: training steps done).
 With the default TrainSettings the CPU-time budget (``max_seconds``) binds, and training
 is then not bit-reproducible; ``--base NAME=VALUE ...`` changes both variants, and
-``--base orientation_steps=1200 max_seconds=600`` trains as ``relay demo`` does, bounded by
+``--base orientation_steps=1000 max_seconds=600`` trains as ``relay demo`` does, bounded by
 steps, which at the install's seed reproduces its estimator exactly (on one thread, as the
 demo's two-at-a-time installs on two cores). Even so a difference of a degree or two is
 noise: rerun with another --seed to see its size, the seed alone moves a camera's heading
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="TrainSettings overrides of variant B")
     ap.add_argument("--base", nargs="+", default=[], metavar="NAME=VALUE",
                     help="TrainSettings overrides of both variants (e.g. the demo's budget: "
-                         "orientation_steps=1200 max_seconds=600)")
+                         "orientation_steps=1000 max_seconds=600)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (both variants)")
     ap.add_argument("--eval-seeds", type=int, nargs="+", default=[7, 11])
     ap.add_argument("--n-eval", type=int, default=400)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -253,3 +254,26 @@ def test_config_of_an_older_checkpoint_keeps_its_unmasked_refiner() -> None:
     assert d["refine_mask"] is True
     del d["refine_mask"]
     assert DetectorConfig.from_dict(d).refine_mask is False
+
+
+def test_a_checkpoint_from_before_orient_crop_keeps_its_64_px_orientation_net(tmp_path) -> None:
+    # Saved with the orientation estimator on the refiner's crop size, without the field:
+    # it loads as that net and estimates headings from 64 px crops; a current config uses
+    # 48 px crops and a net sized for them.
+    old_cfg = dataclasses.replace(SMALL, orient_crop=0)
+    model = _model(cfg=old_cfg)
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, model, old_cfg, "c", {}, {})
+    blob = torch.load(path, weights_only=True)
+    del blob["config"]["orient_crop"]
+    torch.save(blob, path)
+    loaded = load_checkpoint(path)
+    assert loaded.config.orientation_side == SMALL.crop == 64
+    det = Detector(loaded.model)
+    est = det.heading_estimate(np.full((64, 64, 3), 128, np.uint8))
+    assert math.isfinite(est.heading)
+    with pytest.raises(DetectorError, match="orientation crop: expected 64x64x3"):
+        det.heading_estimate(np.full((48, 48, 3), 128, np.uint8))
+    assert DetectorConfig().orientation_side == 48 == SMALL.orientation_side
+    with pytest.raises(DetectorError, match="orient_crop"):
+        DetectorConfig(orient_crop=40).validate()
