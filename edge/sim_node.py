@@ -133,6 +133,7 @@ class SimNode:
             timeout_s=settings.watchdog_s)), WorldBase(self.world))
         self.wall_clock = wall_clock
         self.seq = dict.fromkeys(self.cams, 0)
+        self.cam_order = {cam: i for i, cam in enumerate(self.cams)}  # a tick's truth order
         self.period_ns = {c: round(1e9 / self.world.camera(c).fps) for c in self.cams}
         self.next_frame_ns = dict.fromkeys(self.cams, self.world.time_ns)
         self.pending_cmds: list[tuple[int, CmdVel | SimDrive]] = []  # (apply at sim ns, cmd)
@@ -249,9 +250,7 @@ class SimNode:
     def pump_fast(self):
         self.first_pump_wall = self.first_pump_wall or self.wall_clock()
         if self.tick_queue:  # the tick's next frame, published before the next is rendered
-            out = self._publish_frame(self.tick_queue.pop(0))
-            if not self.tick_queue:
-                out.extend(self._end_tick())
+            out = self._next_frame()
             self.barrier_since = self.wall_clock()
             return out
         if self.awaiting or self.await_cmd_from is not None:
@@ -283,9 +282,7 @@ class SimNode:
             if due_cams and self.settings.clock == "fast":
                 # Physics waits for the tick: its frames come from the next pumps, one each.
                 self._begin_tick(due_cams)
-                out.extend(self._publish_frame(self.tick_queue.pop(0)))
-                if not self.tick_queue:
-                    out.extend(self._end_tick())
+                out.extend(self._next_frame())
                 break
             if due_cams:
                 out.extend(self._publish_tick(due_cams))
@@ -334,8 +331,8 @@ class SimNode:
         self._begin_tick(cams)
         out = []
         while self.tick_queue:
-            out.extend(self._publish_frame(self.tick_queue.pop(0)))
-        return out + self._end_tick()
+            out.extend(self._next_frame())
+        return out
 
     def _begin_tick(self, cams: list[str]) -> None:
         """Queue a tick's frames (the camera in control first) and, on the fast clock, await
@@ -345,6 +342,13 @@ class SimNode:
         self.tick_truths = []
         if self.settings.clock == "fast" and self.engaged and control:
             self.await_cmd_from = self.world.time_ns
+
+    def _next_frame(self) -> list:
+        """The queued tick's next frame, and its truth after the last one."""
+        out = self._publish_frame(self.tick_queue.pop(0))
+        if not self.tick_queue:
+            out.extend(self._end_tick())
+        return out
 
     def _publish_frame(self, cam: str) -> list:
         world = self.world
@@ -372,8 +376,7 @@ class SimNode:
         self.ticks += 1
         if not self.settings.publish_truth:
             return []
-        order = {cam: i for i, cam in enumerate(self.cams)}  # the cameras' own order
-        truths = tuple(sorted(self.tick_truths, key=lambda t: order[t.cam]))
+        truths = tuple(sorted(self.tick_truths, key=lambda t: self.cam_order[t.cam]))
         return [(self.ctx.keys.sim("truth"), SimTruth(
             robot=self.settings.robot, stamp_ns=world.time_ns,
             pose=tuple(map(float, world.robot_pose())),

@@ -667,9 +667,11 @@ class _Walker:
         """(v, w) for the next frame interval given this frame's detection (its box, when
         given, teaches the walker the image scale for :attr:`CollectSettings.coverage_by_floor`)."""
         self.unseen = 0 if seen else self.unseen + 1
+        cell = None  # the visit grid's cell of this frame's centre (row, col)
         if seen and center is not None and self.box is not None:
             row, col = self._cell(center[0], center[1])
-            self.visits[int(row), int(col)] += 1
+            cell = int(row), int(col)
+            self.visits[cell] += 1
             if box is not None and self.s.coverage_by_floor:
                 self.scale.add(center, box)
         if self.turn_left > 0:
@@ -712,9 +714,8 @@ class _Walker:
             self.track.append(center)
             del self.track[:-TRACK_FRAMES]  # the last second of straight driving (at 10 fps)
             direction = self._direction()
-            if direction is not None and self.box is not None:
-                row, col = self._cell(center[0], center[1])
-                self.direction_visits[int(row) * COVERAGE_CELLS + int(col),
+            if direction is not None and cell is not None:
+                self.direction_visits[cell[0] * COVERAGE_CELLS + cell[1],
                                       direction_bin(direction)] += 1
             if self.before_turn is not None:  # until the direction after the turn shows
                 self._learn_yaw_sign()

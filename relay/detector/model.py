@@ -201,8 +201,8 @@ class DetectorModel(nn.Module):
         self.cfg = cfg
         self.position = PositionNet(cfg)
         self.refiner = CropNet(cfg, REFINE_OUT)
-        self.orientation = CropNet(cfg, 2 * cfg.n_bins, cfg.orientation_side)  # bin logits,
-        # bin residuals
+        # bin logits, bin residuals
+        self.orientation = CropNet(cfg, 2 * cfg.n_bins, cfg.orientation_side)
         # The empty scene (BGR uint8, HxWx3) for background subtraction; a buffer so that it
         # travels in the checkpoint's state dict. All zero until set_background().
         self.register_buffer("background", torch.zeros(cfg.frame_h, cfg.frame_w, 3,
