@@ -218,6 +218,9 @@ class ControllerOperatorSettings:
                                   "the robot's image width is unknown (px)")
     full_speed_rad: float = setting(
         _CTRL.full_speed_rad, "heading errors up to this keep the full speed (rad)")
+    turn_in_place_rad: float = setting(
+        _CTRL.turn_in_place_rad, "at and above this heading error the robot turns on the "
+                                 "spot (rad; the speed falls cos-shaped from full_speed_rad)")
     robot_diameter_m: float = setting(_CTRL.robot_diameter_m, "the robot's width across (m)")
     braking_decel: float = setting(
         _CTRL.braking_decel, "deceleration the goal approach plans with (m/s^2; 0 = linear "
@@ -329,7 +332,7 @@ class ControllerOperatorSettings:
             max_angular_speed=self.max_angular_speed, goal_radius_px=self.goal_radius_px,
             slowdown_radius_px=self.slowdown_radius_px, image_yaw_sign=self.image_yaw_sign,
             guard=self.guard, full_speed_rad=self.full_speed_rad,
-            robot_diameter_m=self.robot_diameter_m,
+            turn_in_place_rad=self.turn_in_place_rad, robot_diameter_m=self.robot_diameter_m,
             braking_decel=self.braking_decel, latency_s=self.latency_s,
             rejoin_px=self.rejoin_px, orbit_guard=self.orbit_guard)
 

@@ -76,6 +76,7 @@ MASK_RECIPE = 2
 TARGET_CLEARANCE_M = 0.45  # destinations this far from obstacles (eval_relay's choice)
 TARGET_MARGIN_PX = 40.0  # and the whole robot this far inside the image
 SETTLE_S = 1.0  # sim time watched after the outcome (the last stop acts) before scoring
+PLACE_SETTLE_S = 0.3  # sim time after a placement shows before the robot is used (place)
 
 
 class RunError(RuntimeError):
@@ -419,19 +420,30 @@ def attach(bus: Any, keys: Any, watch: Watch, robot: str,
 
 def place(bus: Any, keys: Any, watch: Watch, robot: str, x: float, y: float, theta: float,
           timeout_s: float = 30.0) -> None:
-    """Set the simulated robot down and wait until the simulator's truth shows it there."""
+    """Set the simulated robot down and wait until the simulator's truth shows it there,
+    PLACE_SETTLE_S of message time after the placement was sent: by then every camera's
+    detector has answered frames of the new pose (the fast clock waits for them), so no
+    camera's latest sighting is still of the robot where it was. A goal sent at once went
+    to a camera that had seen it there: the planner started in that camera and re-planned
+    when it lost the robot."""
     from relay.messages import SimPlace, encode
 
+    with watch.cond:
+        since_ns = watch.truth.stamp_ns if watch.truth is not None else 0
     bus.publish(keys.sim("robot", robot, "place"), encode(SimPlace(robot, x, y, theta)),
                 latest_only=False)
-
-    def there() -> bool:
-        t = watch.truth
-        return t is not None and math.dist(t.pose[:2], (x, y)) < 0.02
-
-    if not watch.wait(there, timeout_s):
+    if not watch.wait(lambda: placement_settled(watch.truth, x, y, since_ns), timeout_s):
         raise RunError(f"the simulator did not place the robot at ({x:.2f}, {y:.2f}) m "
                        f"within {timeout_s:g} s")
+
+
+def placement_settled(truth: Any, x: float, y: float, since_ns: int,
+                      settle_s: float = PLACE_SETTLE_S) -> bool:
+    """Whether ``truth`` (None before the first) shows the robot set down at (x, y) m and
+    is at least ``settle_s`` (message time) later than ``since_ns``, the newest truth when
+    the placement was sent (from the next one on, the simulator's frames show it there)."""
+    return (truth is not None and math.dist(truth.pose[:2], (x, y)) < 0.02
+            and truth.stamp_ns >= since_ns + settle_s * 1e9)
 
 
 def floor_points(world: Any, cam: str) -> list[tuple[float, float]]:
@@ -897,6 +909,7 @@ class Experiment:
 
 def build_parser() -> argparse.ArgumentParser:
     from relay.runtime import ArgumentParser
+    from relay.viz import recording_arg
 
     p = ArgumentParser(prog="relay experiment", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -931,8 +944,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra flags for the planner, e.g. \"--early-handover-px 0\"")
     p.add_argument("--csv", type=Path, help="write one row per traversal here")
     p.add_argument("--json", type=Path, help="write the table, figures and records here")
-    p.add_argument("--record", type=Path, metavar="FILE.rrd",
-                   help="record the protocol in Rerun (relay run viz --save FILE.rrd)")
+    p.add_argument("--record", type=recording_arg, metavar="FILE.rrd",
+                   help="record the protocol in Rerun (relay run viz --save FILE.rrd; '' "
+                        "for none, the default)")
     return p
 
 

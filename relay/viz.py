@@ -30,6 +30,7 @@ timeline (a timestamp), and frames and detections also at their ``frame_seq``.
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import math
 import shutil
@@ -366,6 +367,17 @@ class SinkSpec:
     def web_viewer_url(self) -> str:
         return (f"http://{self.bind}:{self.web_port}/?url="
                 + urllib.parse.quote(self.served_grpc_url(), safe=""))
+
+
+def recording_arg(text: str) -> Path | None:
+    """A ``--record FILE.rrd`` value: None for '' (no recording); a clear error, before any
+    work starts, for a name the viewer's recorder would refuse at the end."""
+    if not text:
+        return None
+    if not text.endswith(".rrd"):
+        raise argparse.ArgumentTypeError(f"recording file {text!r} should end in .rrd "
+                                         "('' for none)")
+    return Path(text)
 
 
 def open_instructions(path: str | Path) -> str:

@@ -7,6 +7,7 @@ from support import Signal, eventually, free_port, run_relay
 
 from relay import messages as m
 from relay.keys import Keys
+from relay.registry import PROCESSES, resolve
 from relay.runtime import Runner
 
 K = Keys()
@@ -28,6 +29,16 @@ def test_help(args):
     proc = run_relay(*args)
     assert proc.returncode == 0, proc.stderr
     assert "usage" in proc.stdout.lower() or "blob-detector" in proc.stdout
+
+
+@pytest.mark.parametrize("name", sorted(PROCESSES))
+def test_every_process_renders_its_help(name, capsys):
+    """Every operator's and edge process's --help, settings included (a help text with a
+    bare % once broke argparse's formatting of `relay run controller --help`)."""
+    with pytest.raises(SystemExit) as stop:
+        resolve(name)(["--help"])
+    assert stop.value.code == 0
+    assert "usage" in capsys.readouterr().out.lower()
 
 
 def test_unknown_operator():

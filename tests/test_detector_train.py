@@ -9,6 +9,7 @@ import math
 import shutil
 import sys
 import threading
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -32,6 +33,7 @@ from relay.detector.collect import (
     save_chunk,
     spin_locations,
     unpack_jpegs,
+    walk_places,
 )
 from relay.detector.labels import headings_from_track, wrap_angle
 from relay.detector.model import (
@@ -355,7 +357,8 @@ def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) 
                             chunk_frames=MIN_LEG_FRAMES)
     out = collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
     assert out["walk_starts"] == 2
-    places = spin_locations(world, CAM, 2, np.random.default_rng([s.seed, 14]))
+    places = walk_places(world, CAM, spin_locations(world, CAM, 2,
+                                                    np.random.default_rng([s.seed, 14])))
     first, second = load_kind(tmp_path, "walk")
     start = np.array(world.pixel_of(CAM, *places[1], world.scenario.robot.base_height))
     assert math.dist(second["det_center"][0], start) < 15.0
@@ -369,6 +372,46 @@ def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) 
     collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
     redone = load_kind(tmp_path, "walk")[1]
     assert math.dist(redone["det_center"][0], start) < 15.0
+
+
+class _GridWorld:
+    """A view of a 10 x 4 grid of floor points (1 m apart), each seen at 10 px per metre
+    with the robot (radius 0.2 m) 20 px tall everywhere, 1 m clear of obstacles except at
+    ``tight`` points (0.25 m): what :func:`walk_places` reads of a world."""
+
+    scenario = SimpleNamespace(robot=SimpleNamespace(base_height=0.0, mast_height=2.0,
+                                                     radius=0.2))
+
+    def __init__(self, tight: tuple[tuple[float, float], ...] = ()) -> None:
+        self.floor_map = SimpleNamespace(clearance_at=lambda x, y: np.array(
+            [0.25 if (a, b) in tight else 1.0 for a, b in zip(x, y, strict=True)]))
+
+    def viewable_positions(self, cam: str, margin_px: float) -> np.ndarray:
+        return np.array([(x, y) for x in range(10) for y in range(4)], float)
+
+    def pixel_of(self, cam: str, x: float, y: float, z: float, occluded_ok: bool = False):
+        return 10.0 * x, 10.0 * y - 10.0 * z
+
+
+def test_walk_legs_start_in_the_middle_of_their_spin_places_part_of_the_view() -> None:
+    """Spins at the view's two far corners; each leg starts at the grid point nearest the
+    centroid of the points nearer its spin than the other's: for (0, 0) those with
+    3x + y < 15 (19 points, centroid (1.89, 1.42)), so (2, 1); for (9, 3) by symmetry
+    (7, 2). A spin place with no point of its own (outside the view) is kept. A point is
+    only taken where it is WALK_PLACE_CLEARANCE_M clear of obstacles beyond the robot's
+    radius, if its part of the view has such a point."""
+    corners = np.array([[0.0, 0.0], [9.0, 3.0]])
+    got = walk_places(_GridWorld(), "c", corners)
+    np.testing.assert_array_equal(got, [[2.0, 1.0], [7.0, 2.0]])
+    got = walk_places(_GridWorld(), "c", np.vstack([corners, [[90.0, 90.0]]]))
+    np.testing.assert_array_equal(got, [[2.0, 1.0], [7.0, 2.0], [90.0, 90.0]])
+    # Not where the floor is tight for the robot: the next nearest the centroid, (2, 2)...
+    got = walk_places(_GridWorld(tight=((2.0, 1.0),)), "c", corners)
+    np.testing.assert_array_equal(got, [[2.0, 2.0], [7.0, 2.0]])
+    # ... unless the whole part is: then the nearest of its clearest points.
+    everywhere = tuple((float(x), float(y)) for x in range(10) for y in range(4))
+    got = walk_places(_GridWorld(tight=everywhere), "c", corners)
+    np.testing.assert_array_equal(got, [[2.0, 1.0], [7.0, 2.0]])
 
 
 def test_label_area_counts_straight_frames_by_the_nearest_place() -> None:
@@ -395,7 +438,8 @@ def test_extra_walk_legs_go_where_the_labels_are_fewest(world: World, tmp_path) 
     s = dataclasses.replace(TINY, walk_starts=2, walk_extra_legs=1,
                             walk_frames=3 * MIN_LEG_FRAMES, chunk_frames=MIN_LEG_FRAMES)
     out = collect_walk(world, CAM, tmp_path, _TruthDetector(world), s)
-    places = spin_locations(world, CAM, 2, np.random.default_rng([s.seed, 14]))
+    places = walk_places(world, CAM, spin_locations(world, CAM, 2,
+                                                    np.random.default_rng([s.seed, 14])))
     uv, size = place_pixels(world, CAM, places)
     first, second, extra = load_kind(tmp_path, "walk")
     area = label_area_per_place(np.concatenate([first["det_box"], second["det_box"]]),

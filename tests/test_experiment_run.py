@@ -11,6 +11,8 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,6 +24,7 @@ from relay.detector.collect import save_chunk
 from relay.drivable import load_mask, save_mask
 from relay.experiment import Destination, Leg, run_protocol
 from relay.experiment_run import (
+    PLACE_SETTLE_S,
     BusRunner,
     RunError,
     Settings,
@@ -35,6 +38,7 @@ from relay.experiment_run import (
     make_masks,
     next_walk_camera,
     on_learned_floor,
+    placement_settled,
     shared_points,
 )
 from relay.fakebus import FakeBus
@@ -89,6 +93,7 @@ class ScriptedSim:
         p = decode(payload, SimPlace)
         self.pose = (p.x, p.y, p.theta)
         self.truth()
+        self.tick(round(PLACE_SETTLE_S / 0.1))  # the clock runs on while the runner waits
 
     def on_goal(self, _key, payload) -> None:
         goal = decode(payload, Goal)
@@ -334,6 +339,20 @@ def test_the_simulator_places_the_robot_for_the_scorer(two_rooms):
         assert node.world.robot_pose() == pytest.approx(before)
 
 
+def test_a_placement_is_used_only_once_the_cameras_have_seen_it():
+    """The robot counts as set down once the truth shows it there 0.3 s (message time) or
+    more after the placement was sent (the newest truth then: 1 s), so that no camera's
+    latest sighting is still of where it was before."""
+    def settled(pose, stamp_s):
+        return placement_settled(SimpleNamespace(pose=pose, stamp_ns=round(stamp_s * 1e9)),
+                                 2.0, 1.5, since_ns=1_000_000_000, settle_s=0.3)
+
+    assert not placement_settled(None, 2.0, 1.5, since_ns=0)
+    assert not settled((5.0, 5.0, 0.0), 1.5)  # still where it was
+    assert not settled((2.0, 1.5, 0.5), 1.2)  # there, but cameras may not have seen it
+    assert settled((2.0, 1.5, 0.5), 1.3) and settled((2.0, 1.51, 0.5), 2.0)
+
+
 def test_pass_through_flags_take_a_single_dashed_flag():
     args = build_parser().parse_args(join_pass_through(
         ["--detector-args", "--heading-track", "--controller-args", "--braking-decel 0",
@@ -341,6 +360,16 @@ def test_pass_through_flags_take_a_single_dashed_flag():
     assert (args.detector_args, args.controller_args, args.planner_args, args.cycles) == (
         "--heading-track", "--braking-decel 0", "--early-handover-px 0", 2)
     assert join_pass_through(["--planner-args"]) == ["--planner-args"]  # argparse says why
+
+
+def test_a_recording_name_is_checked_before_any_work(capsys):
+    parser = build_parser()
+    assert parser.parse_args(["--record", ""]).record is None  # '' = no recording
+    assert parser.parse_args([]).record is None
+    assert parser.parse_args(["--record", "out/run.rrd"]).record == Path("out/run.rrd")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--record", "run.txt"])  # the viewer would refuse it at the end
+    assert "should end in .rrd" in capsys.readouterr().err
 
 
 def test_detector_shards_deal_every_camera_once():

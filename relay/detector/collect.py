@@ -241,6 +241,39 @@ def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np
     return pts[chosen]
 
 
+def walk_places(world: Any, cam: str, spin_places: np.ndarray) -> np.ndarray:
+    """(n, 2) floor points (m) where the walk's legs start, one per spin place: the viewable
+    floor point nearest the floor centroid of the part of the view the spin place stands
+    for (the viewable points nearer to it than to any other spin place, in robot sizes as
+    :func:`spin_locations` counts). The spins go to the view's extremes, where the robot
+    looks most unlike elsewhere; a walk set down there starts in a corner. On
+    ``two_rooms`` camera C the far room's spin place is a pocket between a sofa, a box and
+    a wall, some 30 px across in the image: two legs of 480 frames set down there never
+    left it, and the rest of that room got no heading labels."""
+    spin_places = np.asarray(spin_places, float).reshape(-1, 2)
+    pts = np.asarray(world.viewable_positions(cam, margin_px=8.0), float).reshape(-1, 2)
+    if not len(pts) or not len(spin_places):
+        return spin_places
+    uv, size = place_pixels(world, cam, pts)
+    spin_uv, spin_size = place_pixels(world, cam, spin_places)
+    d = (np.linalg.norm(uv[:, None] - spin_uv[None], axis=2) * 2.0
+         / (size[:, None] + spin_size[None]))
+    owner = d.argmin(axis=1)
+    # Set down clear of furniture by WALK_PLACE_CLEARANCE_M (where the part has such
+    # floor): the grid's reachable points are only just clear at its edges.
+    clearance = world.floor_map.clearance_at(pts[:, 0], pts[:, 1])
+    need = world.scenario.robot.radius + WALK_PLACE_CLEARANCE_M
+    out = spin_places.copy()
+    for j in range(len(spin_places)):
+        mine = owner == j
+        if not mine.any():
+            continue
+        ok = mine & (clearance >= min(need, clearance[mine].max()))
+        centroid = pts[mine].mean(axis=0)
+        out[j] = pts[ok][np.argmin(np.linalg.norm(pts[ok] - centroid, axis=1))]
+    return out
+
+
 def place_pixels(world: Any, cam: str, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (n, 2) of the robot's base centre at floor points (n, 2) and the robot's
     image size there (px, base to mast top, at least 1): where the installer sets it down."""
@@ -398,6 +431,8 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
     return m & (view > 0)
 
 
+WALK_PLACE_CLEARANCE_M = 0.1  # a walk leg's place is this clear of obstacles beyond the
+# robot's radius where its part of the view has such floor (walk_places)
 COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
 DIRECTION_BINS = 4  # image directions of straight driving counted per cell: right, down, ...
 YAW_SIGN_MAX_RAD = 2.6  # a turn this large or larger shows no clear sign in the image
@@ -794,13 +829,13 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     walk; damaged chunks are removed and their frames collected again).
     The walk has ``s.walk_starts`` legs (fewer when a leg would be shorter than
     ``MIN_LEG_FRAMES``), each from one of as many places spread over the view
-    (:func:`spin_locations`), then ``s.walk_extra_legs`` more of the same length, each from
-    the place with the least labelled box area so far (:func:`label_area_per_place`, on
-    the detections); or one leg from ``start_xy`` alone when given. The walker keeps what it
-    learnt (visits, how turns show) from one leg to the next. If the robot stays unseen for
-    10 s it is put back where its leg started (the installer). ``ahead``: render each
-    next frame on a second thread while the frame before it is detected (a second core's
-    worth of speed; the same walk).
+    (:func:`walk_places` of as many :func:`spin_locations`), then ``s.walk_extra_legs``
+    more of the same length, each from the place with the least labelled box area so far
+    (:func:`label_area_per_place`, on the detections); or one leg from ``start_xy`` alone
+    when given. The walker keeps what it learnt (visits, how turns show) from one leg to
+    the next. If the robot stays unseen for 10 s it is put back where its leg started (the
+    installer). ``ahead``: render each next frame on a second thread while the frame
+    before it is detected (a second core's worth of speed; the same walk).
     """
     root = Path(root)
     done = valid_chunks(root, "walk", log)
@@ -825,7 +860,8 @@ def collect_walk(world: Any, cam: str, root: Path, detector: Any, s: CollectSett
     if start_xy is not None:
         places, n_legs = np.array([start_xy], float), 1
     else:
-        places = spin_locations(world, cam, n_spread, np.random.default_rng([s.seed, 14]))
+        places = walk_places(world, cam, spin_locations(
+            world, cam, n_spread, np.random.default_rng([s.seed, 14])))
     place_uv, place_size = place_pixels(world, cam, places)
     leg_places: list[int] = []
 
