@@ -584,11 +584,11 @@ class Installer:
         return summary
 
     def walk(self, cam: str) -> dict[str, Any]:
-        from relay.detector.collect import collect_walk
+        from relay.detector.collect import SIM_WALK_VERSION, collect_walk
         from relay.detector.model import Detector, load_checkpoint
 
         data = self.sim_camera(cam)
-        settings = self._walk_settings()
+        settings = {**self._walk_settings(), "sim_walk_version": SIM_WALK_VERSION}
         self.require(data, "position", "relay install train --camera " + cam)
         inputs = {"position": data.entry("position")["outputs"]}
         if self.is_done(data, "walk", settings, inputs,

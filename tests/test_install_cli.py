@@ -158,6 +158,13 @@ def test_interrupted_install_keeps_its_data_and_the_rerun_reuses_completed_steps
     chunks(root, "walk")[-1].unlink()
     code, out, _ = relay_install(capsys, "walk", "--camera", "7", "--dir", d, *TINY)
     assert code == 0 and "walk: 300 frames (150 new;" in out
+    # A walk the simulator made another way (an older release's leg places) is walked again.
+    import relay.detector.collect as collect
+
+    monkeypatch.setattr(collect, "SIM_WALK_VERSION", collect.SIM_WALK_VERSION + 1)
+    code, out, _ = relay_install(capsys, "walk", "--camera", "7", "--dir", d, *TINY)
+    assert code == 0 and "2 old walk chunks removed" in out
+    assert "walk: 300 frames (300 new;" in out
 
 
 def test_a_walk_resumed_after_the_spins_is_the_walk_of_an_uninterrupted_install(

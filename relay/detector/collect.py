@@ -60,7 +60,8 @@ class CollectSettings:
     n_negatives: int = 120  # frames without the robot
     walk_frames: int = 3360  # frames of random walk (5 min 36 s at 10 fps): 7 legs of 480
     # The walk is this many legs of equal length, each from a place the (simulated)
-    # installer sets the robot down at, spread over the view as the spins are: one long
+    # installer sets the robot down at, spread over the view as the spins are (the middle
+    # of each spin's part of the view: walk_places): one long
     # walk from one place seldom crosses a doorway into the part of a view beyond it (a
     # room seen through a door), and the orientation network fails where it never went.
     walk_starts: int = 5  # (fewer when a leg would be shorter than MIN_LEG_FRAMES)
@@ -431,6 +432,9 @@ def default_boundary(world: Any, cam: str, margin_px: int) -> np.ndarray:
     return m & (view > 0)
 
 
+# Part of the simulated walk's settings (a change walks again): 2, legs set down at
+# walk_places instead of at the spin places.
+SIM_WALK_VERSION = 2
 WALK_PLACE_CLEARANCE_M = 0.1  # a walk leg's place is this clear of obstacles beyond the
 # robot's radius where its part of the view has such floor (walk_places)
 COVERAGE_CELLS = 6  # the walk's visit grid is this many cells on a side
