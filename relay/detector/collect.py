@@ -61,9 +61,9 @@ class CollectSettings:
     walk_frames: int = 3360  # frames of random walk (5 min 36 s at 10 fps): 7 legs of 480
     # The walk is this many legs of equal length, each from a place the (simulated)
     # installer sets the robot down at, spread over the view as the spins are (the middle
-    # of each spin's part of the view: walk_places): one long
-    # walk from one place seldom crosses a doorway into the part of a view beyond it (a
-    # room seen through a door), and the orientation network fails where it never went.
+    # of each spin's part of the view: walk_places): one long walk from one place seldom
+    # crosses a doorway into the part of a view beyond it (a room seen through a door),
+    # and the orientation network fails where it never went.
     walk_starts: int = 5  # (fewer when a leg would be shorter than MIN_LEG_FRAMES)
     # ... then this many more legs of that length, each from the place whose part of the
     # view has the least heading-label box area (straight frames x box size) so far: a
