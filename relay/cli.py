@@ -175,13 +175,20 @@ DEMO_EXPERIMENT = ("--scenario", "default", "--cycles", "1", "--walk-frames", "1
                    "--train", "max_seconds=600")
 
 
+def _recording(text: str) -> Path | None:
+    """``--record``: :func:`relay.viz.recording_arg`, imported only when it is used."""
+    from relay.viz import recording_arg
+
+    return recording_arg(text)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     if not args.smoke:
         from relay.experiment_run import main as experiment_main
 
         print("relay demo: the simulated building: install every camera (cached in "
               f"{args.dir}), learn the handover graph, one destination cycle", flush=True)
-        extra = ["--record", args.record] if args.record else []
+        extra = ["--record", str(args.record)] if args.record else []
         return experiment_main([*DEMO_EXPERIMENT, "--dir", args.dir, *extra,
                                 "--csv", str(Path(args.dir) / "demo.csv"),
                                 "--json", str(Path(args.dir) / "demo.json")])
@@ -194,7 +201,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     flow_file = DATAFLOWS / "smoke.json5"
     text = flow_file.read_text().replace("tcp/127.0.0.1:7447", listen)
     flow = launch.parse_dataflow(text, str(flow_file))
-    record = Path(args.record).resolve() if args.record else None
+    record = args.record.resolve() if args.record else None
     if record is not None:
         from relay import viz
 
@@ -256,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="install and graph cache of the full demo (default: %(default)s)")
     demo.add_argument("--listen", help="smoke: router endpoint (default: a free loopback port)")
     demo.add_argument("--record", default="relay-demo.rrd", metavar="FILE.rrd",
+                      type=_recording,
                       help="Rerun recording of the whole dataflow ('' for none; "
                            "default: relay-demo.rrd)")
     demo.add_argument("--prefix", default=os.environ.get("RELAY_PREFIX", "relay"))

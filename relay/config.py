@@ -71,9 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
                        help="json5 file with these settings (flags given here override it)")
     for f in dataclasses.fields(cls):
         tp, _optional = _base_type(hints[f.name])
-        text = f.metadata.get("help", "").replace("%", "%%")  # argparse formats help with %
+        text = f.metadata.get("help", "")
         default = f.default if f.default is not dataclasses.MISSING else None
         text = f"{text} (default: {default})" if default not in (None, ()) else text
+        text = text.replace("%", "%%")  # argparse formats help with %
         kwargs: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS, "help": text}
         if tp is bool:
             group.add_argument(_flag(f.name), action=argparse.BooleanOptionalAction, **kwargs)

@@ -76,7 +76,7 @@ MASK_RECIPE = 2
 TARGET_CLEARANCE_M = 0.45  # destinations this far from obstacles (eval_relay's choice)
 TARGET_MARGIN_PX = 40.0  # and the whole robot this far inside the image
 SETTLE_S = 1.0  # sim time watched after the outcome (the last stop acts) before scoring
-PLACE_SETTLE_S = 0.3  # sim time after a placement shows before the robot is used (place)
+PLACE_SETTLE_S = 0.3  # sim time after a placement shows before the robot is used, at least
 
 
 class RunError(RuntimeError):
@@ -340,9 +340,9 @@ class Watch:
         self.moves: list[tuple[float, Any]] = []  # (wall arrival, moving CmdVel)
         self.truth: Any = None
         self.collisions = 0
-        # (stamp ns, x m, y m) of every truth: the robot's true path, logged per traversal
-        # against the human's (scoring only, as the rest of the truth here)
-        self.poses: list[tuple[int, float, float]] = []
+        # (stamp ns, x m, y m, theta rad) of every truth: the robot's true path, logged per
+        # traversal against the human's (scoring only, as the rest of the truth here)
+        self.poses: list[tuple[int, float, float, float]] = []
 
     def on_status(self, status: Any, wall: float | None = None) -> None:
         with self.cond:
@@ -359,7 +359,7 @@ class Watch:
     def on_truth(self, truth: Any) -> None:
         with self.cond:
             self.truth = truth
-            self.poses.append((truth.stamp_ns, truth.pose[0], truth.pose[1]))
+            self.poses.append((truth.stamp_ns, *truth.pose[:3]))
             self.cond.notify_all()
 
     def on_collision(self) -> None:
@@ -373,7 +373,20 @@ class Watch:
 
     def _poses(self, start_ns: int, end_ns: int) -> list[tuple[int, float, float]]:
         with self.cond:
-            return [p for p in self.poses if start_ns <= p[0] <= end_ns]
+            return [(t, x, y) for t, x, y, _theta in self.poses if start_ns <= t <= end_ns]
+
+    def first_at(self, x: float, y: float, theta: float, since_ns: int) -> int | None:
+        """Stamp of the first truth at or after ``since_ns`` with the robot at pose (x, y m,
+        theta rad), within 2 cm and 0.05 rad; None if there is none (yet)."""
+        with self.cond:
+            first = None
+            for t, px, py, pth in reversed(self.poses):
+                if t < since_ns:
+                    break
+                if (math.dist((px, py), (x, y)) < 0.02
+                        and abs(math.remainder(pth - theta, 2 * math.pi)) < 0.05):
+                    first = t
+            return first
 
     def path(self, start_ns: int, end_ns: int) -> list[tuple[float, float]]:
         """The robot's true positions (x, y m) between two stamps."""
@@ -419,31 +432,41 @@ def attach(bus: Any, keys: Any, watch: Watch, robot: str,
 
 
 def place(bus: Any, keys: Any, watch: Watch, robot: str, x: float, y: float, theta: float,
-          timeout_s: float = 30.0) -> None:
-    """Set the simulated robot down and wait until the simulator's truth shows it there,
-    PLACE_SETTLE_S of message time after the placement was sent: by then every camera's
-    detector has answered frames of the new pose (the fast clock waits for them), so no
-    camera's latest sighting is still of the robot where it was. A goal sent at once went
-    to a camera that had seen it there: the planner started in that camera and re-planned
-    when it lost the robot."""
+          settle_s: float = PLACE_SETTLE_S, timeout_s: float = 30.0) -> None:
+    """Set the simulated robot down, and return once the simulator's truth is ``settle_s``
+    of message time past the first truth that shows it there (:func:`placement_settled`;
+    :func:`placement_settle_s` for a scenario): by then every camera's detector has
+    answered frames of the new pose (the fast clock waits for them), so no camera's latest
+    sighting is still of the robot where it was. A goal sent at once went to a camera that
+    had seen it there: the planner started in that camera and re-planned when it lost the
+    robot."""
     from relay.messages import SimPlace, encode
 
     with watch.cond:
         since_ns = watch.truth.stamp_ns if watch.truth is not None else 0
     bus.publish(keys.sim("robot", robot, "place"), encode(SimPlace(robot, x, y, theta)),
                 latest_only=False)
-    if not watch.wait(lambda: placement_settled(watch.truth, x, y, since_ns), timeout_s):
+    if not watch.wait(lambda: placement_settled(watch, x, y, theta, since_ns, settle_s),
+                      timeout_s):
         raise RunError(f"the simulator did not place the robot at ({x:.2f}, {y:.2f}) m "
                        f"within {timeout_s:g} s")
 
 
-def placement_settled(truth: Any, x: float, y: float, since_ns: int,
-                      settle_s: float = PLACE_SETTLE_S) -> bool:
-    """Whether ``truth`` (None before the first) shows the robot set down at (x, y) m and
-    is at least ``settle_s`` (message time) later than ``since_ns``, the newest truth when
-    the placement was sent (from the next one on, the simulator's frames show it there)."""
-    return (truth is not None and math.dist(truth.pose[:2], (x, y)) < 0.02
-            and truth.stamp_ns >= since_ns + settle_s * 1e9)
+def placement_settled(watch: Watch, x: float, y: float, theta: float, since_ns: int,
+                      settle_s: float) -> bool:
+    """Whether the newest truth is at least ``settle_s`` later than the first one since
+    ``since_ns`` (the newest when the placement was sent) that shows the robot at the pose."""
+    first = watch.first_at(x, y, theta, since_ns)
+    return (first is not None and watch.truth is not None
+            and watch.truth.stamp_ns >= first + settle_s * 1e9)
+
+
+def placement_settle_s(scenario: Any) -> float:
+    """How long after a placement shows to wait (s): PLACE_SETTLE_S, or two frame periods
+    of the scenario's slowest camera where that is longer (its detector must have answered
+    a frame taken after the placement)."""
+    slowest = min((c.fps for c in scenario.cameras), default=0.0)
+    return max(PLACE_SETTLE_S, 2.0 / slowest) if slowest > 0 else PLACE_SETTLE_S
 
 
 def floor_points(world: Any, cam: str) -> list[tuple[float, float]]:
@@ -543,7 +566,8 @@ class BusRunner:
         starts as the human row's does, as every later one does."""
         assert destination.world is not None
         yaw = self.human.start_heading(self.destinations, destination.index)
-        place(self.bus, self.keys, self.watch, self.robot, *destination.world, yaw)
+        place(self.bus, self.keys, self.watch, self.robot, *destination.world, yaw,
+              settle_s=placement_settle_s(self.world.scenario))
 
     def traverse(self, leg: Leg) -> TraversalRecord:
         from relay.messages import Goal, encode
@@ -860,7 +884,8 @@ class Experiment:
             if not starts:
                 raise RunError(f"camera {cam} sees no free floor point to walk from")
             x, y = rng.choice(starts)
-            place(bus, keys, watch, ROBOT, x, y, rng.uniform(-math.pi, math.pi))
+            place(bus, keys, watch, ROBOT, x, y, rng.uniform(-math.pi, math.pi),
+                  settle_s=placement_settle_s(self.world.scenario))
             detector, size = detectors[cam]
             boundary = walk_boundary(s.dir / "masks" / f"{cam}.png", None, size,
                                      base.boundary_margin_px)

@@ -41,6 +41,11 @@ def test_every_process_renders_its_help(name, capsys):
     assert "usage" in capsys.readouterr().out.lower()
 
 
+def test_a_demo_recording_not_ending_in_rrd_is_refused_before_anything_starts():
+    line = one_line_error(run_relay("demo", "--record", "run.txt"))
+    assert "recording file 'run.txt' should end in .rrd" in line
+
+
 def test_unknown_operator():
     line = one_line_error(run_relay("run", "teleporter"))
     assert "unknown operator or edge process 'teleporter'" in line

@@ -334,6 +334,11 @@ def test_default_settings_build():
         config.load(ControllerOperatorSettings, lost_timeout_s=0.0)
     with pytest.raises(config.ConfigError, match="goal_radius_px"):
         config.load(ControllerOperatorSettings, goal_radius_px=-1.0)
+    # The turn-on-the-spot threshold reaches the heading controller, checked there.
+    ctl = config.load(ControllerOperatorSettings, turn_in_place_rad=1.5).controller_settings()
+    assert ctl.turn_in_place_rad == 1.5
+    with pytest.raises(config.ConfigError, match="turn_in_place_rad"):
+        config.load(ControllerOperatorSettings, turn_in_place_rad=4.0)
 
 
 def plan(*steps):

@@ -376,15 +376,17 @@ def test_walk_legs_start_at_places_spread_over_the_view(world: World, tmp_path) 
 
 class _GridWorld:
     """A view of a 10 x 4 grid of floor points (1 m apart), each seen at 10 px per metre
-    with the robot (radius 0.2 m) 20 px tall everywhere, 1 m clear of obstacles except at
-    ``tight`` points (0.25 m): what :func:`walk_places` reads of a world."""
+    with the robot (radius 0.2 m) 20 px tall everywhere, ``clear`` m clear of obstacles
+    except where ``clearance`` says otherwise: what :func:`walk_places` reads of a world."""
 
     scenario = SimpleNamespace(robot=SimpleNamespace(base_height=0.0, mast_height=2.0,
                                                      radius=0.2))
 
-    def __init__(self, tight: tuple[tuple[float, float], ...] = ()) -> None:
+    def __init__(self, clearance: dict[tuple[float, float], float] | None = None,
+                 clear: float = 1.0) -> None:
+        given = clearance or {}
         self.floor_map = SimpleNamespace(clearance_at=lambda x, y: np.array(
-            [0.25 if (a, b) in tight else 1.0 for a, b in zip(x, y, strict=True)]))
+            [given.get((a, b), clear) for a, b in zip(x, y, strict=True)]))
 
     def viewable_positions(self, cam: str, margin_px: float) -> np.ndarray:
         return np.array([(x, y) for x in range(10) for y in range(4)], float)
@@ -395,23 +397,27 @@ class _GridWorld:
 
 def test_walk_legs_start_in_the_middle_of_their_spin_places_part_of_the_view() -> None:
     """Spins at the view's two far corners; each leg starts at the grid point nearest the
-    centroid of the points nearer its spin than the other's: for (0, 0) those with
-    3x + y < 15 (19 points, centroid (1.89, 1.42)), so (2, 1); for (9, 3) by symmetry
-    (7, 2). A spin place with no point of its own (outside the view) is kept. A point is
-    only taken where it is WALK_PLACE_CLEARANCE_M clear of obstacles beyond the robot's
-    radius, if its part of the view has such a point."""
+    centroid of the points nearer its spin than the other's (ties to the first): for
+    (0, 0) those with 3x + y <= 15 (21 points, centroid (2.14, 1.43)), so (2, 1); for
+    (9, 3) the other 19 (centroid (7.11, 1.58)), so (7, 2). A spin place with no point of
+    its own (outside the view) is kept. A point is only taken where it is
+    WALK_PLACE_CLEARANCE_M clear of obstacles beyond the robot's radius, if its part of the
+    view has such a point; else among the part's clearest (within half that margin)."""
     corners = np.array([[0.0, 0.0], [9.0, 3.0]])
     got = walk_places(_GridWorld(), "c", corners)
     np.testing.assert_array_equal(got, [[2.0, 1.0], [7.0, 2.0]])
     got = walk_places(_GridWorld(), "c", np.vstack([corners, [[90.0, 90.0]]]))
     np.testing.assert_array_equal(got, [[2.0, 1.0], [7.0, 2.0], [90.0, 90.0]])
-    # Not where the floor is tight for the robot: the next nearest the centroid, (2, 2)...
-    got = walk_places(_GridWorld(tight=((2.0, 1.0),)), "c", corners)
+    # Not where the floor is tight for the robot (0.25 m < 0.2 + 0.1): the next nearest
+    # the centroid, (2, 2)...
+    got = walk_places(_GridWorld({(2.0, 1.0): 0.25}), "c", corners)
     np.testing.assert_array_equal(got, [[2.0, 2.0], [7.0, 2.0]])
-    # ... unless the whole part is: then the nearest of its clearest points.
-    everywhere = tuple((float(x), float(y)) for x in range(10) for y in range(4))
-    got = walk_places(_GridWorld(tight=everywhere), "c", corners)
-    np.testing.assert_array_equal(got, [[2.0, 1.0], [7.0, 2.0]])
+    # ... unless the whole part is: then the nearest of its clearest points, those within
+    # 0.05 m of the clearest ((1, 3) at 0.28 m and (3, 0) at 0.26 m; the rest 0.1 m):
+    # (3, 0), 1.67 from the centroid against 1.94. In the other part all are alike.
+    got = walk_places(_GridWorld({(1.0, 3.0): 0.28, (3.0, 0.0): 0.26}, clear=0.1), "c",
+                      corners)
+    np.testing.assert_array_equal(got, [[3.0, 0.0], [7.0, 2.0]])
 
 
 def test_label_area_counts_straight_frames_by_the_nearest_place() -> None:

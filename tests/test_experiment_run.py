@@ -38,6 +38,7 @@ from relay.experiment_run import (
     make_masks,
     next_walk_camera,
     on_learned_floor,
+    placement_settle_s,
     placement_settled,
     shared_points,
 )
@@ -340,17 +341,33 @@ def test_the_simulator_places_the_robot_for_the_scorer(two_rooms):
 
 
 def test_a_placement_is_used_only_once_the_cameras_have_seen_it():
-    """The robot counts as set down once the truth shows it there 0.3 s (message time) or
-    more after the placement was sent (the newest truth then: 1 s), so that no camera's
-    latest sighting is still of where it was before."""
-    def settled(pose, stamp_s):
-        return placement_settled(SimpleNamespace(pose=pose, stamp_ns=round(stamp_s * 1e9)),
-                                 2.0, 1.5, since_ns=1_000_000_000, settle_s=0.3)
+    """The robot counts as set down 0.3 s (message time) after the first truth since the
+    placement was sent that shows it at the placed pose, heading included, so that no
+    camera's latest sighting is still of where it was before."""
+    watch = Watch()
 
-    assert not placement_settled(None, 2.0, 1.5, since_ns=0)
-    assert not settled((5.0, 5.0, 0.0), 1.5)  # still where it was
-    assert not settled((2.0, 1.5, 0.5), 1.2)  # there, but cameras may not have seen it
-    assert settled((2.0, 1.5, 0.5), 1.3) and settled((2.0, 1.51, 0.5), 2.0)
+    def settled() -> bool:
+        return placement_settled(watch, 2.0, 1.5, 0.5, since_ns=1_000_000_000, settle_s=0.3)
+
+    assert not settled()  # no truth yet
+    for stamp_s, pose, want in [
+            (0.9, (2.0, 1.5, 0.5), False),  # there before the placement was sent: not it
+            (1.0, (5.0, 5.0, 0.5), False),  # the newest truth then: still where it was
+            (1.1, (2.0, 1.5, -2.0), False),  # at the place, but not as placed
+            (1.2, (2.0, 1.51, 0.5 + 2 * math.pi), False),  # set down: from here on...
+            (1.4, (2.0, 1.51, 0.5), False),
+            (1.5, (2.0, 1.5, 0.51), True)]:  # ... 0.3 s
+        watch.on_truth(SimTruth(R, round(stamp_s * 1e9), pose, (0.0, 0.0)))
+        assert settled() is want, stamp_s
+
+
+def test_the_wait_after_a_placement_covers_two_frames_of_the_slowest_camera():
+    def scenario(*fps):
+        return SimpleNamespace(cameras=[SimpleNamespace(fps=f) for f in fps])
+
+    assert placement_settle_s(scenario(15.0, 10.0)) == PLACE_SETTLE_S
+    assert placement_settle_s(scenario(15.0, 2.0)) == pytest.approx(1.0)
+    assert placement_settle_s(scenario()) == PLACE_SETTLE_S
 
 
 def test_pass_through_flags_take_a_single_dashed_flag():

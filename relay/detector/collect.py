@@ -249,8 +249,9 @@ def walk_places(world: Any, cam: str, spin_places: np.ndarray) -> np.ndarray:
     :func:`spin_locations` counts). The spins go to the view's extremes, where the robot
     looks most unlike elsewhere; a walk set down there starts in a corner. On
     ``two_rooms`` camera C the far room's spin place is a pocket between a sofa, a box and
-    a wall, some 30 px across in the image: two legs of 480 frames set down there never
-    left it, and the rest of that room got no heading labels."""
+    a wall, some 30 px across in the image: the three legs of 480 frames set down there
+    spent 1408 of their 1440 frames in it, and the rest of that room got few heading
+    labels."""
     spin_places = np.asarray(spin_places, float).reshape(-1, 2)
     pts = np.asarray(world.viewable_positions(cam, margin_px=8.0), float).reshape(-1, 2)
     if not len(pts) or not len(spin_places):
@@ -269,7 +270,9 @@ def walk_places(world: Any, cam: str, spin_places: np.ndarray) -> np.ndarray:
         mine = owner == j
         if not mine.any():
             continue
-        ok = mine & (clearance >= min(need, clearance[mine].max()))
+        # ... else the part's clearest floor, within half that margin of its clearest point.
+        ok = mine & (clearance >= min(need, clearance[mine].max()
+                                      - 0.5 * WALK_PLACE_CLEARANCE_M))
         centroid = pts[mine].mean(axis=0)
         out[j] = pts[ok][np.argmin(np.linalg.norm(pts[ok] - centroid, axis=1))]
     return out
