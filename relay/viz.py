@@ -354,8 +354,8 @@ class SinkSpec:
                            "viewer and the served gRPC server need different ports")
         if self.serve and self.grpc_port == self.web_port:
             raise VizError("grpc_port and web_port must differ")
-        if self.save and not self.save.endswith(".rrd"):
-            raise VizError(f"save: recording file {self.save!r} should end in .rrd")
+        if self.save and (problem := recording_name_problem(self.save)):
+            raise VizError(f"save: {problem}")
 
     @property
     def empty(self) -> bool:
@@ -369,14 +369,19 @@ class SinkSpec:
                 + urllib.parse.quote(self.served_grpc_url(), safe=""))
 
 
+def recording_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be a recording file (None if it can)."""
+    return None if name.endswith(".rrd") else f"recording file {name!r} should end in .rrd"
+
+
 def recording_arg(text: str) -> Path | None:
     """A ``--record FILE.rrd`` value: None for '' (no recording); a clear error, before any
-    work starts, for a name the viewer's recorder would refuse at the end."""
+    work starts, for a name the viewer's recorder (:class:`SinkSpec`) would refuse at the
+    end."""
     if not text:
         return None
-    if not text.endswith(".rrd"):
-        raise argparse.ArgumentTypeError(f"recording file {text!r} should end in .rrd "
-                                         "('' for none)")
+    if problem := recording_name_problem(text):
+        raise argparse.ArgumentTypeError(f"{problem} ('' for none)")
     return Path(text)
 
 
