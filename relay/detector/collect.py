@@ -230,16 +230,18 @@ def spin_locations(world: Any, cam: str, n: int, rng: np.random.Generator) -> np
     pts, uv, size = pts[keep], uv[keep], size[keep]
     first = int(np.argmin(np.linalg.norm(uv - np.median(uv, 0), axis=1)))
     chosen = [first]
-
-    def dist(k: int) -> np.ndarray:
-        return np.linalg.norm(uv - uv[k], axis=1) * 2.0 / (size + size[k])
-
-    d = dist(first)
+    d = size_distance(uv, size, uv[first], size[first])
     for _ in range(n - 1):
         k = int(np.argmax(d + rng.uniform(0, 1e-3, len(d))))
         chosen.append(k)
-        d = np.minimum(d, dist(k))
+        d = np.minimum(d, size_distance(uv, size, uv[k], size[k]))
     return pts[chosen]
+
+
+def size_distance(uv_a: np.ndarray, size_a: Any, uv_b: np.ndarray, size_b: Any) -> np.ndarray:
+    """Image distance between robot centres ``uv`` (..., 2) px in robot sizes, the mean of
+    the robot's image sizes at the two (broadcast like numpy)."""
+    return np.linalg.norm(uv_a - uv_b, axis=-1) * 2.0 / (size_a + size_b)
 
 
 def walk_places(world: Any, cam: str, spin_places: np.ndarray) -> np.ndarray:
@@ -258,9 +260,8 @@ def walk_places(world: Any, cam: str, spin_places: np.ndarray) -> np.ndarray:
         return spin_places
     uv, size = place_pixels(world, cam, pts)
     spin_uv, spin_size = place_pixels(world, cam, spin_places)
-    d = (np.linalg.norm(uv[:, None] - spin_uv[None], axis=2) * 2.0
-         / (size[:, None] + spin_size[None]))
-    owner = d.argmin(axis=1)
+    owner = size_distance(uv[:, None], size[:, None], spin_uv[None], spin_size[None]
+                          ).argmin(axis=1)
     # Set down clear of furniture by WALK_PLACE_CLEARANCE_M (where the part has such
     # floor): the grid's reachable points are only just clear at its edges.
     clearance = world.floor_map.clearance_at(pts[:, 0], pts[:, 1])
