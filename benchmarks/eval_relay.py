@@ -4,6 +4,7 @@
         [--cycle 7 5 3 7 4 8 6] [--field geodesic] [--linear-speed V] [--csv F] [--json F]
         [--planner KEY=VALUE ...] [--controller KEY=VALUE ...] [--graph FILE]
         [--masks DIR | --centre-masks] [--target-masks DIR] [--destinations F] [--breakdown]
+        [--detectors DIR]
 
 What it measures: the relay (operators/planner.py) and the in-camera controllers
 (operators/controller.py, one per camera) driving the simulated robot through the
@@ -25,7 +26,13 @@ two sets of masks are compared on the same targets.
 demo's ``demo.json``), so that the learned system's traversals are driven again with
 perfect detections: with ``--graph`` and ``--masks`` of the same experiment, what is left
 between the two is what the learned detections cost.
-Everything runs in this process in
+``--detectors DIR`` puts the learned detectors in the loop instead of the truth: every tick
+each camera's frame is rendered and JPEG-coded as the simulator publishes it and handed to
+the detector operator (operators/detector.py) with the checkpoints in ``DIR`` (an install's
+``models``); with ``--graph``, ``--masks`` and ``--destinations`` of one experiment this is
+that experiment driven again deterministically, without the bus's timing (each frame's
+detection arrives before the next frame), so a traversal the learned detections slow down
+can be run again and looked at. Everything runs in this process in
 lockstep (the simulator's fast clock): frames of every camera each tick, commands acting
 50 ms after they are published, the same operators and messages as on the bus.
 
@@ -64,9 +71,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
+from edge.sim.render import encode_jpeg
 from edge.sim.scenario import load_scenario
 from edge.sim.world import World
 from operators.controller import Controller, ControllerOperatorSettings
+from operators.detector import DetectorOperator, DetectorOperatorSettings
 from operators.planner import Planner, PlannerOperatorSettings
 from relay import config
 from relay.camgraph import CamGraph, GraphError
@@ -86,7 +95,15 @@ from relay.human_baseline import HumanBaseline
 from relay.install import InstallError, apply_overrides
 from relay.keyexpr import intersects
 from relay.keys import Keys
-from relay.messages import CameraGraph, CmdVel, Detection, Goal, GraphUpdate, HandoverEdge
+from relay.messages import (
+    CameraGraph,
+    CmdVel,
+    Detection,
+    Frame,
+    Goal,
+    GraphUpdate,
+    HandoverEdge,
+)
 
 K = Keys()
 R = "tb2"
@@ -172,8 +189,12 @@ class SimRunner:
                  controller_overrides: dict | None = None, breakdown: bool = False,
                  learned_masks: Path | None = None, centre_masks: bool = False,
                  target_masks: Path | None = None,
-                 destinations: list[Destination] | None = None) -> None:
+                 destinations: list[Destination] | None = None,
+                 detectors: Path | None = None) -> None:
         self.world, self.points, self.log = world, points, log
+        #: --detectors: the learned detectors, fed the rendered frames (None: the truth)
+        self.detector = (None if detectors is None else OperatorHarness(DetectorOperator(
+            config.load(DetectorOperatorSettings, model_dir=str(detectors)))))
         self.fixed_destinations = destinations  # --destinations: an experiment's targets
         self.breakdown = breakdown
         self.lost = collections.Counter()  # --breakdown: s against the human, by cause
@@ -226,6 +247,9 @@ class SimRunner:
         world = self.world
         x, y, _th = world.robot_pose()
         for cam in world.camera_ids:
+            if self.detector is not None:
+                self.detect(cam)
+                continue
             t = world.truth(cam) if world.pixel_of(cam, x, y, occluded_ok=True) else None
             if t is None or not t.visible:
                 det = Detection(cam, self.seq, world.time_ns, False)
@@ -245,6 +269,21 @@ class SimRunner:
         if self.breakdown:
             x, y, _th = world.robot_pose()
             self.trace.append((x, y, *world.robot_velocity()))
+
+    def detect(self, cam: str) -> None:
+        """Camera ``cam``'s frame now, as the simulator publishes it, through the learned
+        detector; its Detection goes on the bus (--detectors)."""
+        assert self.detector is not None
+        world, model = self.world, self.world.camera(cam)
+        frame = Frame(cam=cam, seq=self.seq, stamp_ns=world.time_ns, width=model.width,
+                      height=model.height,
+                      jpeg=encode_jpeg(world.render(cam), world.scenario.sensor.jpeg_quality))
+        replies = self.detector.send(K.frame(cam), frame)
+        if not replies:
+            raise SystemExit(f"eval_relay: error: --detectors: no detection for camera {cam} "
+                             "(is its checkpoint there?)")
+        for key, det in replies:
+            self.publish(key, det)
 
     # --- the protocol ------------------------------------------------------------------------
     def choose_destinations(self, cycle, rng: random.Random) -> list[Destination]:
@@ -399,6 +438,9 @@ def main(argv=None) -> int:
                     help="the targets of an experiment's result (relay experiment --json, "
                          "or the demo's demo.json) instead of drawing them: the learned "
                          "system's traversals again with perfect detections")
+    ap.add_argument("--detectors", metavar="DIR", type=Path,
+                    help="learned detectors in the loop: <cam>.pt checkpoints (an install's "
+                         "models directory) fed the rendered frames, instead of the truth")
     ap.add_argument("--breakdown", action="store_true",
                     help="per traversal: path length against the human's, time stopped "
                          "(see above)")
@@ -420,6 +462,12 @@ def main(argv=None) -> int:
         print(f"eval_relay: error: cameras {sorted(unknown)} are not in {args.scenario}",
               file=sys.stderr)
         return 2
+    if args.detectors is not None:
+        missing = [c for c in world.camera_ids if not (args.detectors / f"{c}.pt").is_file()]
+        if missing:
+            print(f"eval_relay: error: --detectors: no checkpoint for camera(s) "
+                  f"{', '.join(missing)} in {args.detectors}", file=sys.stderr)
+            return 2
     destinations = None
     if args.destinations:
         try:
@@ -457,7 +505,8 @@ def main(argv=None) -> int:
                                controller_overrides=controller_overrides,
                                breakdown=args.breakdown, learned_masks=args.masks,
                                centre_masks=args.centre_masks,
-                               target_masks=args.target_masks, destinations=destinations)
+                               target_masks=args.target_masks, destinations=destinations,
+                               detectors=args.detectors)
         except DrivableError as exc:
             print(f"eval_relay: error: masks: {exc}", file=sys.stderr)
             return 2

@@ -120,6 +120,7 @@ STUCK_WINDOW_S = 1.0  # the detector's headings are checked against the commande
 STUCK_SHARE = 0.35  # ... and are stuck when they followed less than this share of it
 FORESHORTENING_SAMPLES = 300  # cruise measures of a camera's foreshortening kept (median)
 MIN_FORESHORTENING_SAMPLES = 5  # ... needed before the braking curve uses them
+INHERIT_STRAIGHTNESS = 0.7  # a track inherited at a take-over: net move / path length, least
 
 
 @dataclass(frozen=True)
@@ -210,6 +211,10 @@ class ControllerOperatorSettings:
     rejoin_px: float = setting(_CTRL.rejoin_px, "a robot just off the planning mask or the "
                                                 "image drives back onto it from this close "
                                                 "(px, or half its width; 0 = off)")
+    pursuit_m: float = setting(
+        0.15, "steer towards the point this far ahead along the field's path (m; turns into "
+              "bends while driving; 0 = along the field at the robot, the heading "
+              "controller's own default)")
     orbit_guard: bool = setting(_CTRL.orbit_guard, "near the goal, slow down so that the "
                                                    "robot cannot circle it (see "
                                                    "relay.control)")
@@ -334,7 +339,7 @@ class ControllerOperatorSettings:
             guard=self.guard, full_speed_rad=self.full_speed_rad,
             turn_in_place_rad=self.turn_in_place_rad, robot_diameter_m=self.robot_diameter_m,
             braking_decel=self.braking_decel, latency_s=self.latency_s,
-            rejoin_px=self.rejoin_px, orbit_guard=self.orbit_guard)
+            rejoin_px=self.rejoin_px, orbit_guard=self.orbit_guard, pursuit_m=self.pursuit_m)
 
     def field_settings(self) -> GeodesicSettings | None:
         """The geodesic field's settings (None for the potential field: its defaults)."""
@@ -408,6 +413,9 @@ class CameraState:
     #: kept across targets: a property of the view, learnt while driving
     foreshortening: collections.deque = field(
         default_factory=lambda: collections.deque(maxlen=FORESHORTENING_SAMPLES))
+    #: (stamp_ns, centre) of this camera's latest run of seen detections, in control or
+    #: not: a target taken here inherits the motion the robot was making (see _inherit)
+    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
 
     def forget_derived(self) -> None:
         """Drop everything made from the mask (a new mask, or none): its erosion, clearance
@@ -541,7 +549,7 @@ class Controller:
     def _take(self, cam: str, u: float, v: float, goal_id: str, stamp_ns: int,
               plan: Plan | None = None, step: int = 0, active: bool = True,
               through: bool = False, aim: tuple[float, float] | None = None,
-              crossing: Goal | None = None) -> list:
+              crossing: Goal | None = None, heading: float | None = None) -> list:
         """Build the field and make (u, v) in ``cam`` the target (or, for a waypoint with an
         ``aim``, the point on the way from (u, v) to it: :meth:`_aimed`; for a Goal with
         exits, the exit :meth:`_crossing_field` picks); publications to send."""
@@ -566,7 +574,48 @@ class Controller:
                              ref_wall=self.clock(), through=through)
         if not active:
             return []
+        self._inherit(self.target, state)
+        if heading is not None:  # carried over a handover (Goal.heading)
+            self._carry_heading(self.target, heading, stamp_ns)
         return [self._target_status(self.target, "driving", stamp_ns)]
+
+    def _carry_heading(self, t: Target, heading: float, stamp_ns: int) -> None:
+        """Start ``t``'s heading estimate at ``heading`` (rad), the robot's heading as the
+        camera that handed over saw it, mapped into this image by the planner: the robot
+        drove through the handover point, so detections here that disagree with it by more
+        than ``heading_gate_deg`` are outliers from the first frame on (until
+        ``heading_relock_frames`` of them agree), as on any drive forward. Stamped just
+        before the goal, so that the detection the goal answers is judged against it."""
+        t.heading_est, t.heading_stamp = wrap_angle(heading), stamp_ns - 1
+        if t.driving_since is None:
+            t.driving_since = stamp_ns
+
+    def _inherit(self, t: Target, state: CameraState) -> None:
+        """Start ``t`` with the motion the robot was making in its camera: when this camera
+        saw it drive (its centre moved at least twice ``motion_min_px``, near straight,
+        over the last motion window), as it does when control passes on at a handover
+        point, that track is the target's and the robot counts as driving forward since its
+        start, so the direction of motion corrects the detector's heading from the first
+        frame (the robot only drives forwards). A camera taking over often sees the robot
+        at the edge of its view, where its estimator is least reliable: without this the
+        first half-second is steered by that estimate alone (one handover to camera 8 of the
+        default building: four frames 120-165 deg off, the robot turned on the spot and
+        looped before its target)."""
+        s = self.settings
+        window = round(s.motion_window_s * 1e9)
+        if window <= 0 or len(state.recent) < 3:
+            return
+        newest = state.recent[-1][0]
+        run = [(stamp, c) for stamp, c in state.recent if stamp >= newest - window]
+        if len(run) < 3 or newest - run[0][0] < 0.8 * window:
+            return  # not seen long enough
+        points = np.array([c for _stamp, c in run], np.float64)
+        net = float(np.hypot(*(points[-1] - points[0])))
+        length = float(np.hypot(*np.diff(points, axis=0).T).sum())
+        if net < 2.0 * s.motion_min_px or net < INHERIT_STRAIGHTNESS * length:
+            return  # standing (detection jitter) or turning, not driving on
+        t.track.extend(run)
+        t.driving_since = run[0][0]
 
     def _field(self, state: CameraState, u: float, v: float) -> Field:
         """The field towards (u, v), built once per target: a Plan and the planner's step
@@ -829,7 +878,7 @@ class Controller:
             return out  # another camera's controller drives now
         out += self._take(goal.cam, goal.u, goal.v, goal.goal_id, goal.stamp_ns,
                           through=goal.through, aim=goal.aim,
-                          crossing=goal if goal.exits else None)
+                          crossing=goal if goal.exits else None, heading=goal.heading)
         # The detection that made the planner hand over has usually reached this controller
         # before the goal did: answer it now rather than one frame later (and a simulator in
         # lockstep, waiting for the command of this frame, does not stall).
@@ -858,6 +907,11 @@ class Controller:
             newest = self.latest.get(det.cam)
             if newest is None or det.stamp_ns >= newest.stamp_ns:
                 self.latest[det.cam] = det
+                recent = self.cams[det.cam].recent
+                if det.seen and det.center is not None:
+                    recent.append((det.stamp_ns, det.center))
+                else:
+                    recent.clear()
         t = self.target
         if t is None or det.cam != t.cam:
             return None
@@ -869,6 +923,7 @@ class Controller:
             if not det.seen:
                 return None
             t.active = True  # the robot appeared in the camera of the armed step
+            self._inherit(t, self.cams[t.cam])
             t.ref_wall = self.clock()
             out.append(self._target_status(t, "driving", det.stamp_ns))
         if not det.seen or det.center is None:

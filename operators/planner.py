@@ -87,6 +87,14 @@ class PlannerOperatorSettings:
     overlap_px: float = setting(
         _RELAY.overlap_px, "that early handover only within this distance (px) of one of the "
                            "edge's co-detections: in the overlap it was learned from")
+    target_by_point_px: float = setting(
+        _RELAY.target_by_point_px, "onto the last step with the target this close to the "
+                                   "handover point (px), hand over as soon as the last "
+                                   "camera sees the whole robot in the overlap (0 = off)")
+    heading_map_px: float = setting(
+        _RELAY.heading_map_px, "at a handover, pass the robot's heading on to the next camera "
+                               "(through the edge's homography) where the map puts the robot "
+                               "within this distance (px) of that camera's sighting (0 = off)")
     success_radius_px: float = setting(
         _RELAY.success_radius_px, "success within this distance of the target (px)")
     handover_timeout_s: float = setting(
@@ -141,6 +149,7 @@ class PlannerOperatorSettings:
             early_handover_px=self.early_handover_px,
             early_in_overlap=self.early_in_overlap,
             aim_through_overlap=self.aim_through_overlap, overlap_px=self.overlap_px,
+            target_by_point_px=self.target_by_point_px, heading_map_px=self.heading_map_px,
             handover_exits=self.handover_exits, max_exits=self.max_exits,
             success_radius_px=self.success_radius_px,
             handover_timeout_s=self.handover_timeout_s, lost_timeout_s=self.lost_timeout_s,

@@ -23,6 +23,14 @@ distance to the goal (so the turning radius shrinks with the distance and the ro
 orbit the goal), and with the clearance near obstacles (no wide arcs into walls after an
 overshoot). ``guard=False`` is the paper's constant-speed law.
 
+With ``pursuit_m`` the desired heading is not the field's direction at the robot but the
+direction to a point up to that far ahead along the field's path (:func:`pursuit_direction`,
+pure pursuit on the field): a geodesic path turns sharply at the corner of a doorway, and
+steering along it the robot meets the corner as a heading error of the corner's whole
+angle, stops and turns there on the spot; steering at the point ahead it turns into the
+corner while it drives. The straight way to that point must keep a share of the path's
+own clearance, so the corner is cut only as far as the path keeps off it.
+
 Both distance guards need the image scale where the robot is (px per metre). The camera is
 not calibrated, but the robot is known: its detected width in px over its width in metres
 (``robot_diameter_m``) is the local scale, perspective included. With a scale, the goal
@@ -61,7 +69,7 @@ from relay.config import require_finite, setting
 from relay.field import Field
 
 __all__ = ["ControlCommand", "ControllerSettings", "HeadingController", "along_track_scale",
-           "foreshortening", "scale_along", "wrap_angle"]
+           "foreshortening", "pursuit_direction", "scale_along", "wrap_angle"]
 
 Status = Literal["driving", "turning", "reached", "unreachable", "stale"]
 
@@ -125,6 +133,14 @@ class ControllerSettings:
     orbit_guard: bool = setting(
         True, "near the goal, cap v so that the base turning at max_angular_speed can "
               "still pass through the goal with the heading error it has (needs the scale)")
+    pursuit_m: float = setting(
+        0.0, "steer towards the point this far ahead along the field's path (m, by the "
+             "robot's width in the image) instead of along the field's direction at the "
+             "robot, so that it turns into a bend before reaching it instead of stopping "
+             "there and turning; 0 = off (needs the robot's width)")
+    pursuit_keep: float = setting(
+        0.5, "the straight way to that point keeps at least this share of the least "
+             "clearance the path itself keeps up to it (a nearer point is taken otherwise)")
     rejoin_px: float = setting(
         8.0, "when the robot's pixel has no field direction (just off the planning mask or "
              "the image: a box cut by the border, detection noise at a wall), steer towards "
@@ -137,6 +153,9 @@ class ControllerSettings:
         require_finite(self, "kp", "kd", "clearance_slowdown_px", "braking_decel", "latency_s",
                        "rejoin_px", at_least=0)
         require_finite(self, "robot_diameter_m", above=0)
+        require_finite(self, "pursuit_m", at_least=0)
+        if not 0 <= self.pursuit_keep <= 1:
+            raise ValueError("pursuit_keep must be in [0, 1]")
         if self.kp == 0 and self.kd == 0:
             raise ValueError("kp and kd cannot both be 0")
         if self.image_yaw_sign not in (-1, 1):
@@ -246,6 +265,44 @@ def rejoin_direction(field: Field, u: float, v: float, radius_px: float
     return tu / n, tv / n
 
 
+def pursuit_direction(field: Field, u: float, v: float, first: tuple[float, float],
+                      lookahead_px: float, keep: float = 0.5, step_px: float | None = None
+                      ) -> tuple[float, float]:
+    """Unit vector from (u, v) towards the farthest point of the field's path ahead (traced
+    from the field's direction ``first`` there, at most ``lookahead_px`` along it, ending at
+    the goal or where the field has no direction) whose straight way from (u, v) stays on
+    drivable pixels with at least ``keep`` times the least clearance the path keeps up to
+    it; ``first`` where no point ahead qualifies. The path of a geodesic field is drawn
+    taut round every bend: steering along it the robot meets a bend as a heading error of
+    the bend's whole angle and stops there to turn; steering at a point ahead it turns
+    into the bend while still driving. The path is traced in steps of ``step_px`` (default:
+    an eighth of the look-ahead, at least 2 px: each step asks the field once)."""
+    step_px = max(2.0, lookahead_px / 8) if step_px is None else step_px
+    goal = np.array(field.goal, np.float64)
+    here = np.array([u, v], np.float64)
+    path = [here]
+    direction = np.array(first, np.float64)
+    for _ in range(max(1, math.ceil(lookahead_px / step_px))):
+        if np.hypot(*(goal - path[-1])) <= 1.5 * step_px:  # no step ends beside it
+            path.append(goal)
+            break
+        path.append(path[-1] + step_px * direction)
+        nxt = field.direction(*path[-1])
+        if nxt is None:
+            break
+        direction = np.array(nxt, np.float64)
+    points = np.array(path[1:])
+    least = np.minimum.accumulate(field.clearances(points))
+    for i in range(len(points) - 1, -1, -1):  # the farthest first
+        chord = points[i] - here
+        n = max(2, math.ceil(np.hypot(*chord) / step_px) + 1)
+        samples = here + np.linspace(0.0, 1.0, n)[:, None] * chord
+        if (least[i] > 0 and (field.clearances(samples) >= keep * least[i]).all()):
+            norm = float(np.hypot(*chord))
+            return float(chord[0] / norm), float(chord[1] / norm)
+    return first
+
+
 class HeadingController:
     """Stateful PD law; one instance per robot and camera (state = last error and stamp)."""
 
@@ -287,6 +344,11 @@ class HeadingController:
             direction = rejoin_direction(field, u, v, radius)
         if direction is None:
             return self._hold(ControlCommand(0.0, 0.0, "unreachable", stamp_ns, dist))
+        scale = (robot_width_px / s.robot_diameter_m
+                 if robot_width_px is not None and robot_width_px > 0 else None)
+        if s.pursuit_m > 0 and scale is not None and field.clearance(u, v) > 0:
+            direction = pursuit_direction(field, u, v, direction, s.pursuit_m * scale,
+                                          s.pursuit_keep)
         desired = math.atan2(direction[1], direction[0])
         error = wrap_angle(desired - heading)
 
@@ -298,8 +360,6 @@ class HeadingController:
         w = s.image_yaw_sign * (s.kp * error + s.kd * rate)
         w = max(-s.max_angular_speed, min(s.max_angular_speed, w))
 
-        scale = (robot_width_px / s.robot_diameter_m
-                 if robot_width_px is not None and robot_width_px > 0 else None)
         goal_scale = None if scale is None else scale_along(scale, foreshortening, desired)
         v_cmd = s.linear_speed * (self._speed_factor(
             error, math.inf if through else dist,

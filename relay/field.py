@@ -254,6 +254,11 @@ class Field(ABC):
         inside, row, col = _pixel_index(self._free, np.array([[u, v]], dtype=np.float64))
         return float(self.clearance_px[row[0], col[0]]) if inside[0] else 0.0
 
+    def clearances(self, points: np.ndarray) -> np.ndarray:
+        """:meth:`clearance` at (N, 2) points (u, v), px; 0 outside the image."""
+        inside, row, col = _pixel_index(self._free, np.asarray(points, np.float64))
+        return np.where(inside, self.clearance_px[row, col], 0.0)
+
     def goal_distance(self, u: float, v: float) -> float:
         """Straight-line image distance (px) from (u, v) to the goal."""
         return math.hypot(u - self.goal[0], v - self.goal[1])
@@ -539,6 +544,11 @@ class GeodesicField(Field):
         if len(self.exits):
             at = self.values_at(self.exits[:, :2])  # inf: unreachable, never an end
             self.ends = self.exits[np.isfinite(at) & (at >= self.exits[:, 2] - s), :2]
+
+    def clearances(self, points: np.ndarray) -> np.ndarray:
+        """:meth:`clearance` at (N, 2) points (u, v), px; 0 outside the image."""
+        inside, row, col = _pixel_index(self._free, np.asarray(points, np.float64))
+        return np.where(inside, self.clearance_px[row, col], 0.0)
 
     def goal_distance(self, u: float, v: float) -> float:
         """Straight-line image distance (px) from (u, v) to the nearest place the travel

@@ -289,6 +289,11 @@ class Goal:
     next_target: tuple[float, float] | None = None
     homography: tuple[float, ...] = ()
     exits: tuple[tuple[float, float], ...] = ()
+    # The robot's image heading in this camera when control passes to it (rad), carried
+    # over by the planner from the camera that handed over (through the edge's homography):
+    # the controller starts from it instead of from its own first estimates, which at the
+    # edge of its view are the least reliable. None: not known.
+    heading: float | None = None
     TAG: ClassVar[str]
 
     def __post_init__(self) -> None:

@@ -30,7 +30,7 @@ is within ``handover_radius_px`` of the handover point and ``n`` sees the robot 
 ``weak_sighting_ratio`` of ``c``'s score), or already within
 ``early_handover_px`` when ``n`` sees the robot at least as close to its next target as the
 handover point is (cutting the corner the point would make) or, onto the last step with
-the target within twice ``handover_radius_px`` of the point, sees the whole robot while it
+the target within ``target_by_point_px`` of the point, sees the whole robot while it
 is in the overlap the edge was learned from (``overlap_px`` of one of its co-detections in
 ``c``): the last camera drives straight to the target from there instead of the robot
 passing the target at cruise speed on the way to the point and turning back. With
@@ -46,7 +46,12 @@ handover step's Goal instead carries the edge's co-detections as *exits*, with t
 homography, the next camera and its target: ``c``'s controller costs each exit by ``n``'s
 own field from the exit's pixel there and drives to the one where the whole way is
 cheapest (the way across the overlap a shortest path takes, not the point farthest from
-obstacles), and control passes as with an aim. If ``n`` has not seen
+obstacles), and control passes as with an aim. The Goal that passes control to ``n``
+carries the robot's heading there (``Goal.heading``): ``c``'s latest heading, a short step
+along it mapped through the edge's homography, where that map puts the robot within
+``heading_map_px`` of ``n``'s own sighting; ``n`` first sees the robot at the edge of its
+view, where its estimates are the least reliable, and its controller judges them against
+that heading. If ``n`` has not seen
 it ``handover_timeout_s`` after the robot reached the handover region (or its controller
 stopped there), the handover failed: that edge is excluded and the relay
 re-plans. It also re-plans when a camera on the remaining route becomes unavailable (gone
@@ -78,7 +83,7 @@ import numpy as np
 
 from relay.atomic import write_atomic
 from relay.config import require_finite, setting
-from relay.handover import invert_homography, map_point
+from relay.handover import invert_homography, map_point, map_points
 from relay.messages import (
     STATUS_STATES,
     CameraGraph,
@@ -95,6 +100,7 @@ MODES = ("handovers", "time")
 FAILURE_REASONS = ("collision", "lost", "timeout", "no path", "stuck")
 NS = 1_000_000_000
 TIMES_FORMAT = "robot-relay/traversal-times"
+HEADING_STEP_PX = 10.0  # a heading is carried across a handover as this long a step
 
 
 class PlannerError(ValueError):
@@ -401,6 +407,15 @@ class RelaySettings:
                "aim_through_overlap (which it replaces where the edge has a homography)")
     max_exits: int = setting(64, "at most this many exits per handover step (an even "
                                  "sample of the edge's co-detections)")
+    target_by_point_px: float = setting(
+        20.0, "onto the last step with the target this close to the handover point in the "
+              "last camera (px), hand over as soon as that camera sees the whole robot in "
+              "the edge's overlap: it drives straight to the target instead of via the "
+              "point (0 = off)")
+    heading_map_px: float = setting(
+        15.0, "at a handover, give the next camera the robot's heading mapped from the one "
+              "handing over (the edge's homography) when the map puts the robot within "
+              "this distance (px) of where the next camera sees it (0 = never)")
     border_px: float = setting(
         2.0, "a detection box this close to the image edge (px) is cut, not whole")
     overlap_px: float = setting(
@@ -443,6 +458,7 @@ class RelaySettings:
                        "lost_timeout_s", "locate_timeout_s", "fresh_s", "camera_silent_s",
                        "timeout_s", above=0)
         require_finite(self, "settle_s", "ack_timeout_s", "early_handover_px", "border_px",
+                       "target_by_point_px", "heading_map_px",
                        "overlap_px", at_least=0)
         if self.max_exits < 1:
             raise ValueError(f"max_exits must be >= 1, got {self.max_exits}")
@@ -483,6 +499,7 @@ class _Seen:
     center: tuple[float, float] | None
     score: float = 0.0
     whole: bool = False  # the box lies inside the image, clear of its edges (_wholly_seen)
+    heading: float | None = None  # image heading (rad), for carrying it over a handover
 
 
 @dataclass
@@ -580,7 +597,8 @@ class Relay:
     def on_detection(self, det: Detection) -> list[Message]:
         self.latest[det.cam] = _Seen(det.stamp_ns, det.seen, det.center if det.seen else None,
                                      det.score if det.seen else 0.0,
-                                     det.seen and self._inside_image(det))
+                                     det.seen and self._inside_image(det),
+                                     det.heading if det.seen else None)
         self.now_ns = max(self.now_ns, det.stamp_ns)
         t = self.active
         if t is None:
@@ -792,8 +810,9 @@ class Relay:
                        f"{t.compute_s * 1e3:.2f} ms"))
         return out
 
-    def _drive(self, t: _Traversal) -> list[Message]:
-        """Give the current step to its camera's controller (replacing any other)."""
+    def _drive(self, t: _Traversal, heading: float | None = None) -> list[Message]:
+        """Give the current step to its camera's controller (replacing any other), with the
+        robot's image heading there where it is known (``Goal.heading``)."""
         assert t.route is not None
         step = t.route.steps((t.goal.u, t.goal.v))[t.step]
         t.sub_id = f"{t.goal_id}#{t.attempt}.{t.step}"
@@ -808,7 +827,29 @@ class Relay:
         aim = self._aim(t) if through and not crossing else None
         t.aimed = aim is not None or bool(crossing)
         return [Goal(self.robot, step.cam, step.u, step.v, t.sub_id, self.now_ns,
-                     through=through, aim=aim, **crossing)]
+                     through=through, aim=aim, heading=heading, **crossing)]
+
+    def _heading_across(self, edge: HandoverEdge, here: _Seen) -> float | None:
+        """The robot's image heading in ``edge.dst`` from its detection ``here`` in
+        ``edge.src``: a short step along it mapped through the edge's homography (both
+        images see the plane of the robot's top, so the map holds for directions in it
+        too). None without a heading or a homography, or where the map puts the robot more
+        than ``heading_map_px`` from where the next camera sees it (a map fitted badly
+        there)."""
+        there = self.latest.get(edge.dst)
+        if (here.heading is None or here.center is None or len(edge.homography) != 9
+                or there is None or there.center is None
+                or self.settings.heading_map_px <= 0):
+            return None
+        step = HEADING_STEP_PX * np.array([math.cos(here.heading), math.sin(here.heading)])
+        mapped, _scale = map_points(edge.homography, np.array([here.center,
+                                                               here.center + step]))
+        if not np.isfinite(mapped).all():
+            return None
+        if math.dist(mapped[0], there.center) > self.settings.heading_map_px:
+            return None
+        du, dv = mapped[1] - mapped[0]
+        return math.atan2(dv, du) if math.hypot(du, dv) > 1e-6 else None
 
     def _crossing(self, t: _Traversal) -> dict[str, Any]:
         """The Goal fields of a handover step's crossing (``handover_exits``): the next
@@ -893,7 +934,7 @@ class Relay:
                                     (self.now_ns - t.step_start_ns) / NS)
             t.handovers += 1
             t.step += 1
-            out = self._drive(t)
+            out = self._drive(t, heading=self._heading_across(edge, here))
             out.append(self._status("handover", f"handover {edge.src} -> {edge.dst}"))
             return out
         if near and t.handover_wait_since is None:
@@ -938,16 +979,16 @@ class Relay:
         return x0 >= b and y0 >= b and x1 <= det.width - 1 - b and y1 <= det.height - 1 - b
 
     def _target_by_point(self, t: _Traversal, edge: HandoverEdge) -> bool:
-        """Whether the edge leads onto the last step and the target lies within twice the
-        handover radius of the edge's point in the last camera. "Ahead" (below) then holds
-        only that close to the target, where the robot arrives at cruise speed on its way to
-        the point and has to turn back; from the overlap the last camera drives straight to
-        the target instead."""
+        """Whether the edge leads onto the last step and the target lies within
+        ``target_by_point_px`` of the edge's point in the last camera. "Ahead" (below) then
+        holds only that close to the target, where the robot arrives at cruise speed on its
+        way to the point and has to turn back; from the overlap the last camera drives
+        straight to the target instead."""
         assert t.route is not None
         if t.step + 1 != len(t.route.edges):
             return False
         return math.dist(edge.dst_px, (t.goal.u, t.goal.v)) \
-            <= 2 * self.settings.handover_radius_px
+            <= self.settings.target_by_point_px
 
     def _ahead_in_next(self, t: _Traversal, edge: HandoverEdge) -> bool:
         """Whether the next camera sees the robot at least as close to its own target as the

@@ -18,6 +18,7 @@ from relay.control import (
     HeadingController,
     along_track_scale,
     foreshortening,
+    pursuit_direction,
     scale_along,
     wrap_angle,
 )
@@ -340,7 +341,7 @@ def test_settings_validated_on_load() -> None:
                 {"slowdown_radius_px": 2.0}, {"turn_in_place_rad": 4.0},
                 {"min_speed_fraction": 0.0}, {"kp": 0.0, "kd": 0.0},
                 {"full_speed_rad": 1.5}, {"robot_diameter_m": 0.0},
-                {"braking_decel": -1.0}):
+                {"braking_decel": -1.0}, {"pursuit_m": -0.1}, {"pursuit_keep": 1.5}):
         with pytest.raises(ConfigError):
             load(ControllerSettings, **bad)
     assert load(ControllerSettings, kp=3).kp == 3.0
@@ -358,17 +359,19 @@ class Run:
 
 def simulate(field: Field, settings: ControllerSettings, start: tuple[float, float],
              image_heading: float, steps: int = 1200, dt: float = 0.1,
-             px_per_m: float = 100.0) -> Run:
+             px_per_m: float = 100.0, robot_width_px: float | None = None) -> Run:
     """A unicycle on the floor seen by a camera looking straight down: image = floor
     scaled by ``px_per_m`` with v pointing down (u = s*x, v = H - s*y), so image heading
-    = -yaw. Perfect detections every ``dt`` s, stamped with simulated time."""
+    = -yaw. Perfect detections every ``dt`` s, stamped with simulated time; the robot's
+    width in the image is given to the controller when ``robot_width_px`` is."""
     ctl = HeadingController(settings)
     x, y, yaw = start[0] / px_per_m, (H - start[1]) / px_per_m, -image_heading
     path = []
     for k in range(steps):
         u, v = x * px_per_m, H - y * px_per_m
         path.append((u, v))
-        cmd = ctl.step((u, v), wrap_angle(-yaw), round(k * dt * 1e9), field)
+        cmd = ctl.step((u, v), wrap_angle(-yaw), round(k * dt * 1e9), field,
+                       robot_width_px=robot_width_px)
         if cmd.reached:
             return Run(np.array(path), True, k)
         x += cmd.v * math.cos(yaw) * dt
@@ -452,3 +455,69 @@ def test_a_robot_just_off_the_image_drives_back_onto_it() -> None:
     m[:, 318:322] = 0
     split = GeodesicField(m, (500.0, 240.0))
     assert HeadingController().step((316.0, 240.0), 0.0, 0, split).status == "unreachable"
+
+
+# ---------------------------------------------------------------------- pursuit
+
+
+def l_corridor() -> np.ndarray:
+    """An L: a corridor 80 px wide east from (20, 240), turning south at u = 360."""
+    m = np.zeros((H, W), np.uint8)
+    m[200:281, 20:401] = 255
+    m[200:461, 320:401] = 255
+    return m
+
+
+L_GOAL = (360.0, 440.0)
+
+
+def angle_between(a: tuple[float, float], b: tuple[float, float]) -> float:
+    return abs(wrap_angle(math.atan2(a[1], a[0]) - math.atan2(b[1], b[0])))
+
+
+def test_pursuit_turns_into_the_bend_before_reaching_it() -> None:
+    f = GeodesicField(l_corridor(), L_GOAL)
+    here = (250.0, 240.0)
+    first = f.direction(*here)
+    assert first is not None
+    ahead = pursuit_direction(f, *here, first, 150.0, keep=0.5)
+    assert math.hypot(*ahead) == pytest.approx(1.0)
+    assert ahead[1] > first[1] + 0.1  # turned towards the bend (south, +v)
+    # The straight way to the point it aims at stays in the corridor, clear of the corner.
+    way = np.array(here) + np.linspace(0, 100, 51)[:, None] * np.array(ahead)
+    assert (f.clearances(way) >= 5.0).all()
+    # Keeping the path's whole clearance, it cuts the bend less.
+    assert angle_between(pursuit_direction(f, *here, first, 150.0, keep=1.0), first) \
+        < angle_between(ahead, first) - math.radians(2)
+    # A look-ahead shorter than the way to the bend: the field's direction too.
+    assert angle_between(pursuit_direction(f, *here, first, 20.0), first) < math.radians(3)
+
+
+def test_pursuit_within_reach_of_the_goal_aims_at_it() -> None:
+    f = GeodesicField(room(), (300.0, 240.0))
+    here = (290.0, 250.0)
+    ahead = pursuit_direction(f, *here, f.direction(*here), 100.0)
+    assert ahead == pytest.approx((math.sqrt(0.5), -math.sqrt(0.5)), abs=1e-6)
+
+
+def test_pursuit_cuts_the_bend_without_touching_the_walls() -> None:
+    """Round the L at 0.3 m/s: steering 0.3 m ahead along the field's path the robot turns
+    into the bend before it and drives a shorter way than steering along the field at the
+    robot, and neither leaves the corridor."""
+    mask = l_corridor()
+    lengths = {}
+    for pursuit in (0.0, 0.3):
+        f = GeodesicField(mask, L_GOAL)
+        run = simulate(f, ControllerSettings(linear_speed=0.3, pursuit_m=pursuit),
+                       (60.0, 240.0), 0.0, robot_width_px=35.0)
+        assert run.reached
+        cols, rows = (np.rint(run.path[:, i]).astype(int) for i in (0, 1))
+        assert (mask[rows, cols] == 255).all()
+        lengths[pursuit] = float(np.hypot(*np.diff(run.path, axis=0).T).sum())
+    assert lengths[0.3] < lengths[0.0] - 5.0  # px (457 against 450)
+    # Without the robot's width (no scale) the look-ahead is off: the same run as without.
+    f = GeodesicField(mask, L_GOAL)
+    same = simulate(f, ControllerSettings(linear_speed=0.3, pursuit_m=0.3), (60.0, 240.0),
+                    0.0)
+    plain = simulate(f, ControllerSettings(linear_speed=0.3), (60.0, 240.0), 0.0)
+    assert np.array_equal(same.path, plain.path)

@@ -339,6 +339,11 @@ def test_default_settings_build():
     assert ctl.turn_in_place_rad == 1.5
     with pytest.raises(config.ConfigError, match="turn_in_place_rad"):
         config.load(ControllerOperatorSettings, turn_in_place_rad=4.0)
+    # So does the look-ahead along the field's path.
+    assert config.load(ControllerOperatorSettings,
+                       pursuit_m=0.2).controller_settings().pursuit_m == 0.2
+    with pytest.raises(config.ConfigError, match="pursuit_m"):
+        config.load(ControllerOperatorSettings, pursuit_m=-1.0)
 
 
 def plan(*steps):
@@ -380,7 +385,7 @@ def test_plan_with_both_cameras_ours_moves_on(mask_dir):
 
 
 def test_heading_from_motion_when_detector_has_none(mask_dir):
-    h = make(mask_dir)
+    h = make(mask_dir, pursuit_m=0.0)  # compared with the plain heading law below
     h.send(K.goal(ROBOT), goal("7", 40, 100))
     [(_, first)] = h.send(K.detection("7"), det("7", 1.0, (40.0, 30.0), heading=None))
     assert (first.v, first.w) == (0.0, 0.0)  # cannot steer yet, never driven: a stop
@@ -391,11 +396,58 @@ def test_heading_from_motion_when_detector_has_none(mask_dir):
     assert cmd.w == pytest.approx(ref.w)  # heading = direction of motion (down the image)
 
 
+def test_a_camera_taking_over_a_driving_robot_steers_by_the_motion_it_saw(mask_dir):
+    """Camera 7 saw the robot drive down its image (+v, 2 px a frame) for 0.7 s before it
+    was given the robot (as at a handover), and its estimator says all along that the
+    robot faces up, 180 deg off (a front/back confusion at the edge of its view). The
+    controller steers by the motion it saw and drives on; had the robot stood there, that
+    estimate is all it has, and it turns on the spot."""
+    for drove in (True, False):
+        h = make(mask_dir, pursuit_m=0.0)
+        for k in range(8):  # not in control yet: nothing to answer
+            center = (40.0, 20.0 + (2.0 * k if drove else 0.0))
+            h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, center, -math.pi / 2))
+        h.send(K.goal(ROBOT), goal("7", 40, 110))
+        center = (40.0, 36.0 if drove else 20.0)
+        [(_, cmd)] = h.send(K.detection("7"), det("7", 1.8, center, -math.pi / 2))
+        if drove:
+            assert cmd.v > 0 and abs(cmd.w) < 0.2  # on course: straight down
+            # the goal's first command (from the latest detection) and this one
+            assert h.operator.heading_overrides == 2
+        else:
+            assert cmd.v == 0 and abs(cmd.w) == pytest.approx(1.5)  # turns on the spot
+    # A track that jitters in place or circles is no motion to inherit.
+    h = make(mask_dir, pursuit_m=0.0)
+    for k, dv in enumerate((0, 3, 0, 3, 0, 3, 0, 3)):
+        h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0 + dv, 20.0 + dv), -math.pi / 2))
+    h.send(K.goal(ROBOT), goal("7", 40, 110))
+    [(_, cmd)] = h.send(K.detection("7"), det("7", 1.8, (40.0, 20.0), -math.pi / 2))
+    assert cmd.v == 0
+
+
+def test_a_heading_carried_over_a_handover_outvotes_flipped_first_estimates(mask_dir):
+    """The planner hands the robot to camera 7 with its heading there (Goal.heading: down
+    the image, pi/2, mapped from the camera that handed over). Camera 7's first estimates
+    say it faces up (-pi/2): outliers against that heading, so the robot drives on towards
+    the target below it, until heading_relock_frames (3 here) of them agree. Without the
+    heading the first estimate is all there is: the robot turns on the spot."""
+    for carried, forward in ((math.pi / 2, [True, True, False]), (None, [False])):
+        h = make(mask_dir, pursuit_m=0.0, heading_relock_frames=3)
+        h.send(K.detection("7"), det("7", 1.0, (40.0, 20.0), -math.pi / 2))
+        out = h.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="7", u=40, v=110, goal_id="g1",
+                                         stamp_ns=int(1.0 * S), heading=carried))
+        cmds = of(out, CmdVel)
+        for k in range(1, len(forward)):
+            cmds += of(h.send(K.detection("7"), det("7", 1.0 + 0.1 * k, (40.0, 20.0 + k),
+                                                    -math.pi / 2)), CmdVel)
+        assert [c.v > 0 for c in cmds] == forward
+
+
 def test_heading_from_motion_overrides_a_detector_that_disagrees(mask_dir):
     """Driving straight down the image (+v) while the detector says it faces up (-v, a
     front/back confusion): after the motion window, the controller steers by the motion."""
     h = make(mask_dir, motion_window_s=0.5, motion_min_px=3.0, motion_override_deg=45.0,
-             heading_gain=1.0)
+             heading_gain=1.0, pursuit_m=0.0)  # compared with the plain heading law
     h.send(K.goal(ROBOT), goal("7", 40, 110))
     ref = HeadingController(h.operator.settings.controller_settings())
     fld = make_field("geodesic", open_mask(), (40, 110), h.operator.settings.field_settings())

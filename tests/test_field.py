@@ -189,6 +189,14 @@ def test_directions_vectorised_matches_scalar() -> None:
                 assert np.allclose(one, d)
 
 
+def test_clearances_vectorised_matches_scalar() -> None:
+    f = GeodesicField(office(), (600, 420))
+    pts = np.array([[40.5, 40.25], [300, 200], [599, 421], [-3, 5], [700, 10]])
+    clear = f.clearances(pts)
+    assert clear.tolist() == [f.clearance(*p) for p in pts]
+    assert clear[3] == clear[4] == 0.0 and clear[1] > 0  # off the image: 0
+
+
 def test_unreachable_region_gives_none_and_inf() -> None:
     m = room()
     m[:, 318:322] = 0  # a full-height wall: two disconnected rooms

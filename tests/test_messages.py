@@ -35,7 +35,8 @@ codetections = st.builds(
     pixel_b=st.tuples(coord, coord), score=st.floats(0, 1), skew_ns=st.integers(0, 10**9))
 goals = st.one_of(
     st.builds(m.Goal, robot=text, cam=text, u=coord, v=coord, goal_id=st.text(max_size=8),
-              stamp_ns=stamp, through=st.booleans(), aim=st.none() | st.tuples(coord, coord)),
+              stamp_ns=stamp, through=st.booleans(), aim=st.none() | st.tuples(coord, coord),
+              heading=st.none() | st.floats(-math.pi, math.pi)),
     st.builds(m.Goal, robot=text, cam=text, u=coord, v=coord, goal_id=st.text(max_size=8),
               stamp_ns=stamp, through=st.just(True), next_cam=text,
               next_target=st.tuples(coord, coord),

@@ -130,6 +130,37 @@ def test_goals_on_the_controllers_key_are_not_traversals():
     assert h.send(K.goal(R), Goal(R, "4", 1.0, 2.0)) == []
 
 
+#: Camera 7's image turned a quarter round into camera 5's: (u, v) -> (100 - v, u - 50).
+TURN_7_TO_5 = (0.0, -1.0, 100.0, 1.0, 0.0, -50.0, 0.0, 0.0, 1.0)
+
+
+def test_the_next_camera_gets_the_heading_the_robot_had_mapped_into_its_image():
+    """At the handover the robot is at (93, 53) in camera 7 heading along +u (0 rad); the
+    edge's homography turns 7's image a quarter round into 5's, so there it heads along +v
+    (pi/2), and the map puts it at (47, 43), where camera 5 sees it. The step's Goal carries
+    that heading; none where camera 5 sees the robot farther than heading_map_px (15) from
+    where the map puts it (a bad fit there), at heading_map_px 0, or without a homography."""
+    def handover(c5, homography=TURN_7_TO_5, **kw):
+        h = make(early_handover_px=0, **kw)
+        g = graph()
+        h.send(K.graph_update(), GraphUpdate(dataclasses.replace(g, edges=tuple(
+            dataclasses.replace(e, homography=homography) if (e.src, e.dst) == ("7", "5")
+            else e for e in g.edges))))
+        see(h, 1.0, c7=(50.0, 50.0))
+        h.send(K.traverse(R), Goal(R, "4", *TARGET, goal_id="g1", stamp_ns=int(S)))
+        ack(h, 1.0)
+        see(h, 2.0, c7=(70.0, 53.0))
+        [goal] = of(see(h, 3.0, c7=(93.0, 53.0), c5=c5), Goal)
+        assert goal.cam == "5"
+        return goal.heading
+
+    assert handover((47.0, 43.0)) == pytest.approx(math.pi / 2)
+    assert handover((57.0, 43.0)) == pytest.approx(math.pi / 2)  # 10 px off: still
+    assert handover((67.0, 43.0)) is None  # 20 px off
+    assert handover((47.0, 43.0), heading_map_px=0.0) is None
+    assert handover((47.0, 43.0), homography=()) is None
+
+
 def test_hand_over_only_within_the_radius_and_when_the_next_camera_sees():
     h = make(early_handover_px=0)
     start(h)
@@ -635,7 +666,7 @@ def test_onto_the_last_step_the_overlap_hands_over_even_when_not_ahead():
     """Target (5, 5) in camera 5, 7 px from the edge's point (0, 0) there: "at least as
     close to the target as the point is" would only hold within 7 px of the target, where
     the robot arrives at cruise speed on its way to the point. Onto the last step, with the
-    target within twice the handover radius of the point, a whole sighting by camera 5
+    target within target_by_point_px (20) of the point, a whole sighting by camera 5
     while the robot is in the overlap hands over (aiming off)."""
     h = make(early_handover_px=40)
     h.send(K.graph_update(), GraphUpdate(aimed_graph()))
@@ -692,3 +723,18 @@ def test_without_early_in_overlap_a_target_away_from_the_point_needs_the_robot_a
     assert of(sight(h, 2.0, (70.0, 50.0), whole("5", 2.0, (100.0, 100.0))), Goal) == []
     out = sight(h, 3.0, (70.0, 50.0), whole("5", 3.0, (20.0, 20.0)))  # 28 px: ahead
     assert [g.cam for g in of(out, Goal)] == ["5"]
+
+
+def test_onto_the_last_step_a_target_within_target_by_point_px_hands_over_in_the_overlap():
+    """The target (40, 40) lies 57 px from the edge's point in camera 5. Within
+    target_by_point_px (60) of it, onto the last step, a whole sighting in the overlap
+    hands over though camera 5 sees the robot farther from the target (85 px) than the
+    point is; at 0 (off) only a sighting ahead of the point does, as above."""
+    for by_point, handed_over in ((60.0, True), (0.0, False)):
+        h = make(early_handover_px=40, target_by_point_px=by_point)
+        h.send(K.graph_update(), GraphUpdate(aimed_graph()))
+        see(h, 1.0, c7=(50.0, 50.0))
+        h.send(K.traverse(R), Goal(R, "5", 40.0, 40.0, goal_id="g1", stamp_ns=int(S)))
+        ack(h, 1.0)
+        out = sight(h, 2.0, (70.0, 50.0), whole("5", 2.0, (100.0, 100.0)))
+        assert [g.cam for g in of(out, Goal)] == (["5"] if handed_over else [])
