@@ -280,8 +280,9 @@ class SimRunner:
                       jpeg=encode_jpeg(world.render(cam), world.scenario.sensor.jpeg_quality))
         replies = self.detector.send(K.frame(cam), frame)
         if not replies:
-            raise SystemExit(f"eval_relay: error: --detectors: no detection for camera {cam} "
-                             "(is its checkpoint there?)")
+            raise SystemExit(f"eval_relay: error: --detectors: camera {cam}'s checkpoint "
+                             "gave no detection (missing, corrupt, or made for another "
+                             "camera or resolution: see the log above)")
         for key, det in replies:
             self.publish(key, det)
 

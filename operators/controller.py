@@ -585,10 +585,15 @@ class Controller:
         drove through the handover point, so detections here that disagree with it by more
         than ``heading_gate_deg`` are outliers from the first frame on (until
         ``heading_relock_frames`` of them agree), as on any drive forward. Stamped just
-        before the goal, so that the detection the goal answers is judged against it."""
-        t.heading_est, t.heading_stamp = wrap_angle(heading), stamp_ns - 1
+        before the goal or this camera's latest detection, whichever is older: the goal
+        answers that detection at once, and its stamp may be older than the goal's (the
+        planner stamps with the newest detection of any camera, and cameras are not in
+        step), so that it too is judged against the carried heading."""
+        latest = self.latest.get(t.cam)
+        ref = stamp_ns if latest is None else min(stamp_ns, latest.stamp_ns)
+        t.heading_est, t.heading_stamp = wrap_angle(heading), ref - 1
         if t.driving_since is None:
-            t.driving_since = stamp_ns
+            t.driving_since = ref
 
     def _inherit(self, t: Target, state: CameraState) -> None:
         """Start ``t`` with the motion the robot was making in its camera: when this camera
@@ -929,7 +934,8 @@ class Controller:
         if not det.seen or det.center is None:
             timeout = self._check_stamp_timeout(det.stamp_ns, "lost")
             return out + (timeout or self._hold(det.stamp_ns))
-        t.track.append((det.stamp_ns, det.center))
+        if not t.track or t.track[-1][0] != det.stamp_ns:  # (inherited with the take)
+            t.track.append((det.stamp_ns, det.center))
         heading, from_motion = self._fused_heading(t, det)
         if t.last_center is not None:
             du, dv = det.center[0] - t.last_center[0], det.center[1] - t.last_center[1]

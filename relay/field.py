@@ -545,11 +545,6 @@ class GeodesicField(Field):
             at = self.values_at(self.exits[:, :2])  # inf: unreachable, never an end
             self.ends = self.exits[np.isfinite(at) & (at >= self.exits[:, 2] - s), :2]
 
-    def clearances(self, points: np.ndarray) -> np.ndarray:
-        """:meth:`clearance` at (N, 2) points (u, v), px; 0 outside the image."""
-        inside, row, col = _pixel_index(self._free, np.asarray(points, np.float64))
-        return np.where(inside, self.clearance_px[row, col], 0.0)
-
     def goal_distance(self, u: float, v: float) -> float:
         """Straight-line image distance (px) from (u, v) to the nearest place the travel
         ends: the goal, or an exit no cheaper way leads on through (``ends``)."""

@@ -30,7 +30,8 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 
 WIRE_MAJOR = 1
-WIRE_MINOR = 3  # 1: HandoverEdge.homography, Goal.aim; 2: Status.ended_ns; 3: Goal.exits
+WIRE_MINOR = 4  # 1: HandoverEdge.homography, Goal.aim; 2: Status.ended_ns; 3: Goal.exits;
+#                4: Goal.heading
 #: Largest payload :func:`decode` accepts by default (a 640x480 JPEG is ~60 KB).
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 

@@ -514,7 +514,7 @@ def test_pursuit_cuts_the_bend_without_touching_the_walls() -> None:
         cols, rows = (np.rint(run.path[:, i]).astype(int) for i in (0, 1))
         assert (mask[rows, cols] == 255).all()
         lengths[pursuit] = float(np.hypot(*np.diff(run.path, axis=0).T).sum())
-    assert lengths[0.3] < lengths[0.0] - 5.0  # px (457 against 450)
+    assert lengths[0.3] < lengths[0.0] - 5.0  # px (450 with the look-ahead, 457 without)
     # Without the robot's width (no scale) the look-ahead is off: the same run as without.
     f = GeodesicField(mask, L_GOAL)
     same = simulate(f, ControllerSettings(linear_speed=0.3, pursuit_m=0.3), (60.0, 240.0),

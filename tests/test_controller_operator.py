@@ -429,11 +429,15 @@ def test_a_heading_carried_over_a_handover_outvotes_flipped_first_estimates(mask
     """The planner hands the robot to camera 7 with its heading there (Goal.heading: down
     the image, pi/2, mapped from the camera that handed over). Camera 7's first estimates
     say it faces up (-pi/2): outliers against that heading, so the robot drives on towards
-    the target below it, until heading_relock_frames (3 here) of them agree. Without the
-    heading the first estimate is all there is: the robot turns on the spot."""
-    for carried, forward in ((math.pi / 2, [True, True, False]), (None, [False])):
+    the target below it, until heading_relock_frames (3 here) of them agree; also when
+    the detection the goal answers at once is older than the goal (the planner stamps it
+    with another camera's newer detection). Without the heading the first estimate is all
+    there is: the robot turns on the spot."""
+    for carried, first, forward in ((math.pi / 2, 1.0, [True, True, False]),
+                                    (math.pi / 2, 0.98, [True, True, False]),
+                                    (None, 1.0, [False])):
         h = make(mask_dir, pursuit_m=0.0, heading_relock_frames=3)
-        h.send(K.detection("7"), det("7", 1.0, (40.0, 20.0), -math.pi / 2))
+        h.send(K.detection("7"), det("7", first, (40.0, 20.0), -math.pi / 2))
         out = h.send(K.goal(ROBOT), Goal(robot=ROBOT, cam="7", u=40, v=110, goal_id="g1",
                                          stamp_ns=int(1.0 * S), heading=carried))
         cmds = of(out, CmdVel)
