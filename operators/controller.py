@@ -619,7 +619,7 @@ class Controller:
         length = float(np.hypot(*np.diff(points, axis=0).T).sum())
         if net < 2.0 * s.motion_min_px or net < INHERIT_STRAIGHTNESS * length:
             return  # standing (detection jitter) or turning, not driving on
-        t.track.extend(run)
+        t.track.extend(run[:-1])  # the newest is the detection the take answers next
         t.driving_since = run[0][0]
 
     def _field(self, state: CameraState, u: float, v: float) -> Field:
@@ -934,8 +934,7 @@ class Controller:
         if not det.seen or det.center is None:
             timeout = self._check_stamp_timeout(det.stamp_ns, "lost")
             return out + (timeout or self._hold(det.stamp_ns))
-        if not t.track or t.track[-1][0] != det.stamp_ns:  # (inherited with the take)
-            t.track.append((det.stamp_ns, det.center))
+        t.track.append((det.stamp_ns, det.center))
         heading, from_motion = self._fused_heading(t, det)
         if t.last_center is not None:
             du, dv = det.center[0] - t.last_center[0], det.center[1] - t.last_center[1]

@@ -266,8 +266,7 @@ def rejoin_direction(field: Field, u: float, v: float, radius_px: float
 
 
 def pursuit_direction(field: Field, u: float, v: float, first: tuple[float, float],
-                      lookahead_px: float, keep: float = 0.5, step_px: float | None = None
-                      ) -> tuple[float, float]:
+                      lookahead_px: float, keep: float = 0.5) -> tuple[float, float]:
     """Unit vector from (u, v) towards the farthest point of the field's path ahead (traced
     from the field's direction ``first`` there, at most ``lookahead_px`` along it, ending at
     the goal or where the field has no direction) whose straight way from (u, v) stays on
@@ -275,9 +274,9 @@ def pursuit_direction(field: Field, u: float, v: float, first: tuple[float, floa
     it; ``first`` where no point ahead qualifies. The path of a geodesic field is drawn
     taut round every bend: steering along it the robot meets a bend as a heading error of
     the bend's whole angle and stops there to turn; steering at a point ahead it turns
-    into the bend while still driving. The path is traced in steps of ``step_px`` (default:
-    an eighth of the look-ahead, at least 2 px: each step asks the field once)."""
-    step_px = max(2.0, lookahead_px / 8) if step_px is None else step_px
+    into the bend while still driving. The path is traced in steps of an eighth of the
+    look-ahead, at least 2 px (each step asks the field once)."""
+    step_px = max(2.0, lookahead_px / 8)
     goal = np.array(field.goal, np.float64)
     here = np.array([u, v], np.float64)
     path = [here]

@@ -251,13 +251,11 @@ class Field(ABC):
 
     def clearance(self, u: float, v: float) -> float:
         """Distance (px) from (u, v) to the nearest obstacle or image border; 0 outside."""
-        inside, row, col = _pixel_index(self._free, np.array([[u, v]], dtype=np.float64))
-        return float(self.clearance_px[row[0], col[0]]) if inside[0] else 0.0
+        return float(self.clearances(np.array([[u, v]]))[0])
 
     def clearances(self, points: np.ndarray) -> np.ndarray:
         """:meth:`clearance` at (N, 2) points (u, v), px; 0 outside the image."""
-        inside, row, col = _pixel_index(self._free, np.asarray(points, np.float64))
-        return np.where(inside, self.clearance_px[row, col], 0.0)
+        return pixel_values(self.clearance_px, points, outside=0.0)
 
     def goal_distance(self, u: float, v: float) -> float:
         """Straight-line image distance (px) from (u, v) to the goal."""
@@ -749,8 +747,7 @@ class GeodesicField(Field):
         delta = centre - p[:, None, :]
         dist = np.hypot(delta[..., 0], delta[..., 1])
         ok &= (dist >= 0.5 * s) & (dist <= 2.5 * s)  # a nearer centre would be overshot
-        inside, row, col = _pixel_index(self._free, p)
-        clear = np.where(inside, self.clearance_px[row, col], 0.0)
+        clear = self.clearances(p)
         k, cut = self.settings.clearance_weight_px, self.settings.clearance_cutoff_px
         step_cost = 1.0 + k * np.maximum(0.0, 1.0 / np.maximum(clear, 0.5) - 1.0 / cut)
         score = np.where(ok, self.grid[crc, ccc] + step_cost[:, None] * dist, np.inf)
